@@ -18,8 +18,9 @@ import pathlib
 
 import numpy as np
 
-from benchmarks import scenes as bench_scenes
-from benchmarks.bench import _atomic_write, _meta
+from optical_models.app import bench_scenes
+from optical_models.app.bench import bench_metadata
+from optical_models.io.files import atomic_write_text
 
 
 def main(argv=None):
@@ -32,7 +33,7 @@ def main(argv=None):
     import mitsuba as mi
     import optical_models as om
     om.use()
-    from optical_models.auto import choose
+    from integrators.auto import choose
     rows = []
     for name in bench_scenes.SCENES:
         scene = mi.load_dict(bench_scenes.scene_dict(name, args.size))
@@ -51,10 +52,10 @@ def main(argv=None):
                      "render_noise_at_spp": render_noise, "within_tolerance": realised <= args.tolerance})
         print("%-16s %-26s realised model error %.4f (render noise at %d spp %.4f)  %s" % (
             name, choice.model, realised, args.spp, render_noise, choice))
-    out = dict(_meta(args.size, False), tolerance=args.tolerance, spp=args.spp, ref_spp=args.ref_spp,
+    out = dict(bench_metadata(args.size, False), tolerance=args.tolerance, spp=args.spp, ref_spp=args.ref_spp,
                rows=rows)
     path = pathlib.Path(__file__).resolve().parent / "results" / "auto.json"
-    _atomic_write(path, json.dumps(out, indent=2))
+    atomic_write_text(path, json.dumps(out, indent=2))
     print("wrote", path)
 
 

@@ -39,14 +39,14 @@ BUDGET_S = {"dvr_emission_absorption": 45, "dvr_single_scatter": 60, "dvr_multip
 
 
 def smoke_volume(om):
-    from optical_models.fit import resample
+    from optical_models.fitting.fit import resample
     v = om.load_volume(DATA / "smoke_density_111x222x112_float16.raw")
     d = np.maximum(resample(v.data[..., None], (32, 32, 32, 1))[..., 0], 0)
     return om.Volume(d / d.max() * SMOKE_TAU, spacing=(0.5 / 32, 1 / 32, 0.5 / 32))
 
 
 def views(om, vol, spp):
-    from optical_models import fit as F
+    from optical_models.fitting import fit as F
     return (F.orbit_sensors(vol, F.orbit_views(VIEWS), SIZE, SIZE, spp),
             F.orbit_sensors(vol, F.held_out_view(VIEWS), SIZE, SIZE, spp)[0])
 
@@ -56,7 +56,7 @@ def rel_err(x, ref):
 
 
 def tf_recovery(om, mi):
-    from optical_models import fit as F
+    from optical_models.fitting import fit as F
     vol = om.load_volume(DATA / "neghip_64x64x64_uint8.nhdr")
     true = om.TransferFunction.preset("neghip")
     tau = np.maximum(true.values()["tau"], 0.01)
@@ -92,7 +92,7 @@ def identifiability(om, mi, scene, sensors, keys):
     """Which TF control values the views constrain: the dense Jacobian of the renders with
     respect to log(control value) at the true TF, column-scaled; the predicted 1-sigma relative
     error of each value for image noise of NOISE per pixel (float32 renders are ~1e-7)."""
-    from optical_models.bridge import SceneRenderer
+    from optical_models.fitting.bridge import SceneRenderer
     r = SceneRenderer(scene, keys, sensors)
     x = r.values()
     J = r.jacobian(x, 0).reshape(sum(v.size for v in x.values()), -1).T.astype(np.float64)
@@ -125,7 +125,7 @@ def smoke_scene(om, mi, vol, model, sigma_t=None, albedo=0.8, emission=0.0, scal
 
 
 def smoke_extinction(om, mi, vol, model, optimiser, spp, targets, held_target, budget, target_model=None):
-    from optical_models import fit as F
+    from optical_models.fitting import fit as F
     sensors, held = views(om, vol, spp)
     init = np.full(vol.data.shape, 0.1 * SMOKE_TAU, np.float32)
     scene = smoke_scene(om, mi, vol, model, sigma_t=init, emission=0.5 if model != "dvr_multiple_mc" else 0.0)
@@ -185,15 +185,15 @@ def tutorial_baseline(om, mi, dr, vol, targets, budget, spp):
 
 
 def score_with_volpath(om, mi, vol, grid, held_target):
-    from optical_models import fit as F
-    from optical_models.compare import psnr
+    from optical_models.fitting import fit as F
+    from optical_models.app.compare import psnr
     _, held = views(om, vol, 256)
     scene = smoke_scene(om, mi, vol, "volpath", sigma_t=grid)
     return psnr(F.render_views(scene, [held], spp=256)[0], held_target)
 
 
 def albedo_grid(om, mi, vol, budget):
-    from optical_models import fit as F
+    from optical_models.fitting import fit as F
     zz, yy, xx = np.meshgrid(*(np.linspace(0, 1, n) for n in vol.data.shape), indexing="ij")
     true = (0.35 + 0.6 * yy).astype(np.float32)            # albedo rising with height
     sensors, held = views(om, vol, 16)
@@ -221,7 +221,7 @@ def main():
     import drjit as dr
     import mitsuba as mi
     import optical_models as om
-    from optical_models import fit as F
+    from optical_models.fitting import fit as F
     om.use()
     t_all = time.perf_counter()
     rows = [tf_recovery(om, mi)]

@@ -1,4 +1,4 @@
-"""Grid solvers against the published plane-parallel slab values (harness: optical_models.slab).
+"""Grid solvers against the published plane-parallel slab values (harness: optical_models.physics.slab).
 
 Each grid-solver integrator (``dvr_zonal``, ``dvr_discrete_ordinates`` order N,
 ``dvr_pn`` order N) renders g = E + S_1 + S_ms: exact single scattering plus the
@@ -39,7 +39,8 @@ import warnings
 
 import numpy as np
 
-from benchmarks import bench
+from optical_models.app import bench
+from optical_models.io.files import atomic_write_text
 
 HERE = pathlib.Path(__file__).resolve().parent
 LATERAL = 3
@@ -72,7 +73,7 @@ TIMING = ("cold_s: the first measurement of a configuration (compilation, tables
 
 def medium(case):
     """The case's slab as a constant-coefficient ``dvr`` medium (world thickness slab.THICKNESS)."""
-    from optical_models import slab
+    from optical_models.physics import slab
     c = CASES[case]
     phase = {"type": "hg", "g": c["g"]} if c["g"] else {"type": "isotropic"}
     return {"type": "dvr", "sigma_t": c["tau0"] / slab.THICKNESS, "albedo": c["albedo"], "phase": phase}
@@ -80,7 +81,7 @@ def medium(case):
 
 def measurements(case):
     """[(quantity, published value, fn(integrator dict, width) -> value)] of a case."""
-    from optical_models import slab
+    from optical_models.physics import slab
     c = CASES[case]
     med = medium(case)
     if case in ("thin", "thick"):
@@ -142,7 +143,7 @@ def run_config(case, model, params, nz, width, lateral=LATERAL, meas=None):
 
 
 def run_case(case, log):
-    from optical_models.render import plugin_exists
+    from optical_models.app.render import plugin_exists
     c = CASES[case]
     meas = measurements(case)
     log("== %s: %s" % (case, {k: v for k, v in c.items()}))
@@ -190,7 +191,7 @@ def chart(result, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from optical_models.imageio import save_figure
+    from optical_models.io.imageio import save_figure
     names = list(result["cases"])
     fig, axes = plt.subplots(1, len(names), figsize=(5.2 * len(names), 4.6))
     for ax, name in zip(np.atleast_1d(axes), names):
@@ -242,7 +243,7 @@ def main(argv=None):
     import optical_models as om
     om.use()
     t0 = time.perf_counter()
-    meta = bench._meta(4, False)
+    meta = bench.bench_metadata(4, False)
     meta.update(timing=TIMING, size=4, spp=1, flux_spp=FLUX_SPP, flux_batches=FLUX_BATCHES,
                 error="rel_err = value / published - 1; max_abs_rel_err over a case's quantities",
                 medium="dvr (constant coefficients), thickness 1000 world units")
@@ -252,7 +253,7 @@ def main(argv=None):
     if a.sensitivity:
         result["sensitivity"] = run_sensitivity(print)
     result["total_s"] = time.perf_counter() - t0
-    bench._atomic_write(HERE / "results" / "grid_slab.json", json.dumps(result, indent=1))
+    atomic_write_text(HERE / "results" / "grid_slab.json", json.dumps(result, indent=1))
     chart(result, HERE / "charts" / "grid_slab.png")
     print_table(result)
     print("total %.0f s" % result["total_s"])

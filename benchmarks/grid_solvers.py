@@ -31,7 +31,8 @@ import warnings
 
 import numpy as np
 
-from benchmarks import bench, scenes
+from optical_models.app import bench, bench_scenes as scenes
+from optical_models.io.files import atomic_write_text
 
 HERE = pathlib.Path(__file__).resolve().parent
 SMOKE_TAU = 4.0
@@ -109,7 +110,7 @@ def _err(x, ref, noise, own_noise):
 
 def run_scene(name, scene, spp_ref, spp, log):
     import mitsuba as mi
-    from optical_models.render import plugin_exists
+    from optical_models.app.render import plugin_exists
     log("scene %s" % name)
     ref, refinfo = reference(scene, spp_ref, log)
     noise = refinfo["noise_rel_l2"]
@@ -146,7 +147,7 @@ def chart(result, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from optical_models.imageio import save_figure
+    from optical_models.io.imageio import save_figure
     names = list(result["scenes"])
     fig, axes = plt.subplots(1, len(names), figsize=(6 * len(names), 4.8))
     for ax, name in zip(np.atleast_1d(axes), names):
@@ -201,14 +202,14 @@ def main(argv=None):
     import optical_models as om
     om.use()
     builders = {"cube": cube_scene, "smoke": smoke_scene}
-    meta = bench._meta(a.size, False)
+    meta = bench.bench_metadata(a.size, False)
     meta.update(timing=TIMING, size=a.size, spp=a.spp, smoke_tau=SMOKE_TAU, albedo=ALBEDO,
                 error="relative L2 over pixels and RGB against dvr_multiple_mc, reference noise "
                       "and the render's own noise (noise_rel_l2, two seeds) subtracted in quadrature (raw_rel_l2 without)")
     result = dict(meta, scenes={})
     for name in a.scenes.split(","):
         result["scenes"][name] = run_scene(name, builders[name](a.size), a.spp_ref, a.spp, print)
-    bench._atomic_write(HERE / "results" / "grid_solvers.json", json.dumps(result, indent=1))
+    atomic_write_text(HERE / "results" / "grid_solvers.json", json.dumps(result, indent=1))
     chart(result, HERE / "charts" / "grid_solvers.png")
     print_table(result)
 

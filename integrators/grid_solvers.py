@@ -310,7 +310,7 @@ class GridSolverIntegrator(SingleScatter):
         return image
 
     def _export(self, path):
-        from optical_models.volumes import Volume, save_volume
+        from optical_models.io.volumes import Volume, save_volume
         m = self.solution.medium
         save_volume(os.fspath(path), Volume(np.array(self.radiance), m.spacing, m.origin))
 

@@ -14,12 +14,12 @@ from .variant import use, VariantError
 __version__ = "0.1.0"
 
 _LAZY = {
-    "load_volume": ("optical_models.volumes", "load_volume"),
-    "save_volume": ("optical_models.volumes", "save_volume"),
-    "Volume": ("optical_models.volumes", "Volume"),
-    "default_volume": ("optical_models.volumes", "default_volume"),
-    "TransferFunction": ("optical_models.transfer", "TransferFunction"),
-    "scene_for_volume": ("optical_models.scene", "scene_for_volume"),
+    "load_volume": ("optical_models.io.volumes", "load_volume"),
+    "save_volume": ("optical_models.io.volumes", "save_volume"),
+    "Volume": ("optical_models.io.volumes", "Volume"),
+    "default_volume": ("optical_models.io.volumes", "default_volume"),
+    "TransferFunction": ("optical_models.physics.transfer", "TransferFunction"),
+    "scene_for_volume": ("optical_models.app.scene", "scene_for_volume"),
     "InputError": ("optical_models.errors", "InputError"),
 }
 

@@ -26,7 +26,7 @@ _LLVM_HINT = ("Dr.Jit 1.5 needs LLVM >= %d as a shared library. On Debian/Ubuntu
 
 # Modules of optical_models that register Mitsuba plugins; every module of the
 # `integrators` package that defines register() is added automatically.
-PLUGIN_MODULES = ("optical_models.phase", "optical_models.medium")
+PLUGIN_MODULES = ("optical_models.plugins.phase", "optical_models.plugins.medium")
 
 _registered = set()
 
@@ -73,12 +73,7 @@ def _register_plugins(mi):
     import integrators
     names += ["integrators." + m.name for m in pkgutil.iter_modules(integrators.__path__)]
     for name in names:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name == name:   # a rung that does not exist yet
-                continue
-            raise
+        module = importlib.import_module(name)
         if name in sys.modules and getattr(module, "_om_variant", None) not in (None, mi.variant()):
             module = importlib.reload(module)  # classes are bound to the variant at import
         if hasattr(module, "register"):

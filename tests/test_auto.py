@@ -7,7 +7,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from optical_models.auto import choose
+from integrators.auto import choose
 
 T = mi.ScalarTransform4f
 

@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from benchmarks import bench, scenes
+from optical_models.app import bench, bench_scenes as scenes
 from optical_models.errors import InputError
 
 POINT_KEYS = {"knob", "spp", "time_s", "cold_time_s", "rel_l2", "rmse", "rel_mse", "psnr_db", "mean"}

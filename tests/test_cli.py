@@ -17,7 +17,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def run_cli(*args, cwd=None):
     env = dict(os.environ)
-    return subprocess.run([sys.executable, "-m", "optical_models.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "optical_models.app.cli", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd or ROOT, env=env, timeout=600)
 
 
@@ -52,7 +52,7 @@ def test_render_volume_png_and_exr(tmp_path, small_vol):
                        "--spp", 2, "-q")
         assert proc.returncode == 0, proc.stderr
         assert out.is_file() and out.stat().st_size > 0
-    from optical_models.imageio import read_image
+    from optical_models.io.imageio import read_image
     img = read_image(tmp_path / "img.exr")
     assert img.shape == (16, 16, 3) and np.isfinite(img).all() and img.max() > 0
 
@@ -74,7 +74,7 @@ def test_render_scene_xml_with_define_and_integrator(tmp_path):
     out = tmp_path / "o.exr"
     proc = run_cli("render", xml, "-o", out, "-D", "res=12", "--spp", 256, "-q")
     assert proc.returncode == 0, proc.stderr
-    from optical_models.imageio import read_image
+    from optical_models.io.imageio import read_image
     img = read_image(out)
     assert img.shape == (12, 12, 3)
     # the central 2x2 pixels' rays cross ~2 units of sigma_t = 1: Beer-Lambert e^-2 of the unit

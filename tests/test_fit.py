@@ -18,8 +18,8 @@ import pytest
 
 import mitsuba as mi
 import optical_models as om
-from optical_models import fit as F
-from optical_models.bridge import SceneRenderer
+from optical_models.fitting import fit as F
+from optical_models.fitting.bridge import SceneRenderer
 from optical_models.errors import InputError
 
 SIZE = 16

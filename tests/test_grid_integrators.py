@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import optical_models as om
-from optical_models.render import plugin_exists
+from optical_models.app.render import plugin_exists
 
 T = mi.ScalarTransform4f
 pytestmark = pytest.mark.skipif(not plugin_exists("dvr_zonal"), reason="zonal solver not available")
@@ -81,7 +81,7 @@ def test_unsupported_emitter_is_a_clear_error():
         "type": "hdrfilm", "width": 4, "height": 4}},
         "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "dvr", "sigma_t": 1.0}},
         "spot": {"type": "spot", "to_world": T().look_at(origin=[0, 3, 0], target=[0, 0, 0], up=[0, 0, 1])}})
-    from optical_models.render import render
+    from optical_models.app.render import render
     with pytest.raises(om.InputError, match="SpotLight is not supported by the grid solvers"):
         render(scene, integrator=mi.load_dict({"type": "dvr_zonal", "resolution": 4}), spp=1)
 

@@ -1,4 +1,4 @@
-"""Grid-solver integrators against the published slab values (harness: optical_models.slab).
+"""Grid-solver integrators against the published slab values (harness: optical_models.physics.slab).
 
 The renders are deterministic (exact single scattering + the grid solve; 1 spp, 4x4 pixels of
 a laterally uniform slab), so each tolerance is a measured error (benchmarks/grid_slab.py at
@@ -11,8 +11,8 @@ resample Mitsuba's homogeneous medium at b90991a), thickness 1000 world units.
 """
 import pytest
 
-from optical_models import slab
-from optical_models.render import plugin_exists
+from optical_models.physics import slab
+from optical_models.app.render import plugin_exists
 
 THIN, THICK = (1 / 32, 0.2), (32.0, 1.0)
 THIN_WIDTH = 40.0    # at mu0 = mu = 0.1 the rays cross 10 thicknesses laterally through the slab

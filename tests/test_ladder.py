@@ -1,6 +1,6 @@
 """The deterministic ladder against exact answers and against Mitsuba's volpath.
 
-Closed forms come from ``optical_models.reference`` (homogeneous slab/cube);
+Closed forms come from ``optical_models.physics.reference`` (homogeneous slab/cube);
 volpath comparisons use a real dataset (bucky, 32³) and a statistical test:
 K independent passes of each estimator, a Welch t-test on the image mean and
 on each of 4 tiles (Bonferroni), two-sided at false-failure rate 1e-4 per
@@ -18,7 +18,7 @@ import pytest
 from scipy import stats
 
 import optical_models as om
-from optical_models import reference as ref
+from optical_models.physics import reference as ref
 
 T = mi.ScalarTransform4f
 ALPHA = 1e-4          # false-failure rate of each statistical test

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from optical_models.errors import InputError
-from optical_models.medium import DVRMedium
-from optical_models.transfer import TransferFunction as TF
+from optical_models.plugins.medium import DVRMedium
+from optical_models.physics.transfer import TransferFunction as TF
 
 RNG = np.random.default_rng(11)
 CUBE = mi.ScalarTransform4f().translate([-1, -1, -1]).scale([2, 2, 2])     # exactly the [-1, 1]^3 cube

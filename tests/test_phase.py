@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from mitsuba.chi2 import ChiSquareTest, PhaseFunctionAdapter, SphericalDomain
 
-from optical_models import reference as ref
+from optical_models.physics import reference as ref
 
 TILTED = [0.6, 0.0, 0.8]
 OBLIQUE = [-0.48, 0.6, -0.64]

@@ -1,4 +1,4 @@
-"""Internal consistency of the closed forms in optical_models.reference (pure numpy).
+"""Internal consistency of the closed forms in optical_models.physics.reference (pure numpy).
 
 Every closed form is checked against brute-force Gauss–Legendre quadrature of
 its ray integral (eq. 14) and against its optically thin / thick limits.
@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from optical_models import reference as ref
+from optical_models.physics import reference as ref
 from optical_models.errors import InputError
 
 

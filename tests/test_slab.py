@@ -1,4 +1,4 @@
-"""Plane-parallel slab benchmarks with dvr_multiple_mc (harness: optical_models.slab).
+"""Plane-parallel slab benchmarks with dvr_multiple_mc (harness: optical_models.physics.slab).
 
 Fast tests check at the precision their sample counts afford: |m - ref| < 3·se, se
 measured (quoted per test; false-failure rate ~0.3% each); the slow ones demand what the
@@ -47,7 +47,7 @@ def test_disort1_thin_fast(mu):
 @pytest.mark.parametrize("mu", [0.1, 0.5, 1.0])
 def test_disort1_thick_fast(mu):
     """tau0 = 32, omega = 1, mu0 = 0.1 (se ~0.4-0.9% at 128 spp x 256 pixels). Catches the
-    float32 spawn-offset skip of the top layer (2-4% low; see optical_models.slab)."""
+    float32 spawn-offset skip of the top layer (2-4% low; see optical_models.physics.slab)."""
     ref = slab.DISORT1[THICK][mu]
     m, se = slab.slab_radiance(MC, *THICK, None, 0.1, mu, spp=128, seed=130 + int(10 * mu), size=16)
     _report(m, se, ref)

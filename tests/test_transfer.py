@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from optical_models.errors import InputError
-from optical_models.transfer import (TransferFunction as TF, extinction_to_opacity, list_presets,
+from optical_models.physics.transfer import (TransferFunction as TF, extinction_to_opacity, list_presets,
                                      opacity_to_extinction)
-import optical_models.transfer as transfer
+import optical_models.physics.transfer as transfer
 
 EPS32 = 2.0 ** -24
 RNG = np.random.default_rng(20240601)
@@ -259,7 +259,7 @@ def test_validation_errors(tmp_path):
 def test_mono_variant_takes_luminance():
     """Run in a fresh process: the variant is global to the test session."""
     code = ("import optical_models as om, numpy as np; om.use('llvm_ad_mono'); import mitsuba as mi\n"
-            "from optical_models.transfer import TransferFunction as TF\n"
+            "from optical_models.physics.transfer import TransferFunction as TF\n"
             "tf = TF([0, 1], [[0, 0, 0], [1, 2, 3]], 0.5, [[0, 0, 0], [3, 0, 0]])\n"
             "s, a, e = tf.eval(mi.Float(0.5))\n"
             "print(s[0][0], a[0][0], e[0][0])\n")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import optical_models as om
-from optical_models import volumes
+from optical_models.io import volumes
 
 # file -> (sizes X Y Z, stored dtype, spacing, (min, max)) as given in /work/shared/data/README.md
 README = {
@@ -211,7 +211,7 @@ def test_default_volume_is_the_packaged_bucky(loaded):
     vol = om.default_volume()
     np.testing.assert_array_equal(vol.data, loaded("bucky_32x32x32_uint8.nhdr").data)
     assert vol.spacing == (1.0, 1.0, 1.0) and vol.dtype == "uint8"
-    assert os.path.dirname(vol.path) == os.path.dirname(volumes.__file__) + os.sep + "data"
+    assert os.path.dirname(vol.path) == os.path.dirname(os.path.dirname(volumes.__file__)) + os.sep + "data"
 
 
 # ---------------------------------------------------------------- bad input

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
+from optical_models.errors import InputError
 
 
 def _channels(name, value, shape):
@@ -494,7 +494,7 @@ class Solution:
 
     def to_vol(self, path, field="g"):
         """Write a field ('g', 'scatter', 'direct', 'emission') as a Mitsuba .vol via om.save_volume."""
-        from ..volumes import Volume, save_volume
+        from optical_models.io.volumes import Volume, save_volume
         if field not in ("g", "scatter", "direct", "emission"):
             raise InputError("Solution.to_vol: field %r is not g, scatter, direct or emission" % (field,))
         m = self.medium

@@ -66,7 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
+from optical_models.errors import InputError
 from . import grid
 
 ORDERS = (1, 3)

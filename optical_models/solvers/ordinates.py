@@ -61,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ..errors import InputError
+from optical_models.errors import InputError
 from . import grid, krylov
 
 METHODS = ("auto", "source_iteration", "gmres")

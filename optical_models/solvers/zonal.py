@@ -53,7 +53,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from ..errors import InputError
+from optical_models.errors import InputError
 from . import grid, krylov
 
 DENSE_MAX = 4096          # 16³ voxels: F is 4096² float32 = 64 MB per channel

@@ -5,7 +5,7 @@ grids, transfer-function control values, HG g),
 
     L(theta) = 1/(N P) sum_k sum_pixels rho(I_k(theta) - T_k) + lambda TV(theta)
 
-where I_k is Max's ray integral rendered from sensor k (``optical_models.bridge``
+where I_k is Max's ray integral rendered from sensor k (``optical_models.fitting.bridge``
 turns the Dr.Jit render and its adjoint into a JAX function), T_k the target
 image, rho the L2 or L1 penalty and TV the smoothed total variation
 mean sqrt(|grad theta|^2 + eps^2) of every grid. Positivity (tau, C) comes from
@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from .errors import InputError
+from optical_models.errors import InputError
 
 OPTIMISERS = ("lbfgs", "adam", "lm")
 PARAMETERISATIONS = ("log", "softplus")
@@ -119,7 +119,7 @@ def _check_targets(targets, sensors, names):
 
 
 def _load_targets(targets):
-    from .imageio import read_image
+    from optical_models.io.imageio import read_image
     names, arrays = [], []
     for i, t in enumerate(targets):
         if isinstance(t, (str, os.PathLike)):
@@ -132,7 +132,7 @@ def _load_targets(targets):
 
 
 def _integrator(scene, model):
-    from .render import make_integrator
+    from optical_models.app.render import make_integrator
     integrator = make_integrator(model) if isinstance(model, str) else (model or scene.integrator())
     # Mitsuba's Python AD integrators (path replay) derive from ADIntegrator; the class is
     # matched by name since mitsuba.ad and mitsuba.python.ad load the module twice
@@ -221,7 +221,7 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
               unknowns, where CG on the normal equations terminates exactly).
     """
     import mitsuba as mi
-    from .bridge import SceneRenderer
+    from optical_models.fitting.bridge import SceneRenderer
     t_setup = time.perf_counter()
     if isinstance(scene, dict):
         scene = mi.load_dict(scene)
@@ -279,7 +279,7 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
     values = {k: resample(values[k], levels[-1][k]) for k in keys}
     renderer.fresh_seeds = False
     images = _render_eval(renderer, values, eval_spp, seed)
-    from .compare import psnr, rmse
+    from optical_models.app.compare import psnr, rmse
     result = FitResult(values=values, history=run.history,
                        initial_loss=run.history[0]["loss"] if run.history else float("nan"),
                        final_loss=run.loss_of_result(), optimiser=optimiser, stochastic=stochastic,
@@ -543,7 +543,7 @@ def held_out_view(n):
 def orbit_sensors(vol, views, width, height, spp=16):
     """Perspective sensors framing ``vol``'s bounding box from each direction in ``views``."""
     import mitsuba as mi
-    from .scene import DEFAULT_FOV, orbit_origin
+    from optical_models.app.scene import DEFAULT_FOV, orbit_origin
     lo, hi = (np.asarray(b, float) for b in vol.bbox)
     center, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
     sensors = []
@@ -624,8 +624,8 @@ def _parse_init(items):
 def _cli_scene(args):
     """(scene, training sensors, held-out sensor or None, volume or None, TF or None)."""
     import mitsuba as mi
-    from .render import load_scene
-    from .scene import scene_for_volume
+    from optical_models.app.render import load_scene
+    from optical_models.app.scene import scene_for_volume
     if bool(args.scene) == bool(args.volume):
         raise InputError("fit: give either SCENE.xml or --volume FILE")
     n = len(args.targets)
@@ -641,17 +641,17 @@ def _cli_scene(args):
             raise InputError("%s: %d sensors but %d target images%s (one target per sensor)"
                              % (args.scene, len(sensors), n, " + 1 held-out" if args.held_out else ""))
         return scene, sensors[:n], sensors[n] if args.held_out else None, None, None
-    from .transfer import TransferFunction
-    from .volumes import load_volume
+    from optical_models.physics.transfer import TransferFunction
+    from optical_models.io.volumes import load_volume
     vol = load_volume(args.volume)
     tf = TransferFunction.from_json(args.transfer_function) if args.transfer_function else None
     model = args.model or "dvr_emission_absorption"
-    from .render import check_integrator
+    from optical_models.app.render import check_integrator
     check_integrator(model)
     ip = {"max_depth": -1} if model == "dvr_multiple_mc" else None
     scene = mi.load_dict(scene_for_volume(vol, transfer_function=tf, model=model,
                                           width=8, height=8, spp=args.spp, integrator_params=ip))
-    from .imageio import read_image
+    from optical_models.io.imageio import read_image
     if args.render_targets:
         n, width, height = args.render_targets, args.size, args.size
     else:
@@ -663,7 +663,7 @@ def _cli_scene(args):
 
 def cmd_fit(args):
     """The ``optical-models fit`` command; returns the exit code."""
-    from . import imageio
+    from optical_models.io import imageio
     out = pathlib.Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError("%s: --out is a file, not a folder" % out)
@@ -675,7 +675,7 @@ def cmd_fit(args):
     out.mkdir(parents=True, exist_ok=True)
     model = args.model if args.scene else (args.model or "dvr_emission_absorption")
     if args.render_targets:
-        from .render import make_integrator
+        from optical_models.app.render import make_integrator
         integrator = make_integrator(model) if model else None
         images = render_views(scene, sensors + ([held] if held else []), integrator, args.spp)
         for i, image in enumerate(images[:len(sensors)]):
@@ -700,9 +700,10 @@ def cmd_fit(args):
 
 def write_outputs(out, result, scene, vol, tf, target_paths):
     """Fitted grids (.vol), TF JSON, fit.json, loss.png and fitted-vs-target renders in ``out``."""
-    from . import imageio
-    from .volumes import Volume, save_volume
-    from .transfer import TransferFunction
+    from optical_models.io import imageio
+    from optical_models.io.files import atomic_write_text
+    from optical_models.io.volumes import Volume, save_volume
+    from optical_models.physics.transfer import TransferFunction
     lo, hi = (vol.bbox if vol is not None else (np.asarray(scene.bbox().min), np.asarray(scene.bbox().max)))
     scalars, written = {}, []
     for key, value in result.values.items():
@@ -723,8 +724,8 @@ def write_outputs(out, result, scene, vol, tf, target_paths):
                "initial_loss": result.initial_loss, "final_loss": result.final_loss,
                "train_psnr_db": result.train_psnr, "held_out": result.held_out, "timings": result.timings,
                "levels": result.levels, "values": scalars, "files": written}
-    _atomic_text(out / "fit.json", json.dumps(summary, indent=1))
-    _atomic_text(out / "loss.json", json.dumps(result.history, indent=0))
+    atomic_write_text(out / "fit.json", json.dumps(summary, indent=1))
+    atomic_write_text(out / "loss.json", json.dumps(result.history, indent=0))
     _loss_plot(out / "loss.png", result.history)
     targets, _ = _load_targets(target_paths)
     for i, (fitted, target) in enumerate(zip(result.images, targets)):
@@ -732,12 +733,6 @@ def write_outputs(out, result, scene, vol, tf, target_paths):
                             np.concatenate([fitted, np.asarray(target)[..., :fitted.shape[-1]]], axis=1))
     if result.held_out_image is not None:
         imageio.write_image(out / "held_out_fitted.png", result.held_out_image)
-
-
-def _atomic_text(path, text):
-    tmp = path.with_name("." + path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _loss_plot(path, history):
@@ -754,5 +749,5 @@ def _loss_plot(path, history):
     ax.set_ylabel("loss")
     ax.set_title("fit loss (dotted: coarse-to-fine levels)")
     fig.tight_layout()
-    from .imageio import save_figure
+    from optical_models.io.imageio import save_figure
     save_figure(fig, path)

@@ -26,7 +26,7 @@ import pathlib
 
 import numpy as np
 
-DATA = pathlib.Path(os.environ.get("OPTICAL_MODELS_DATA", pathlib.Path(__file__).resolve().parents[2]
+DATA = pathlib.Path(os.environ.get("OPTICAL_MODELS_DATA", pathlib.Path(__file__).resolve().parents[3]
                                    / "shared" / "data"))
 SMOKE_FILE = "smoke_density_111x222x112_float16.raw"
 SMOKE_SIZES, SMOKE_SPACING = (111, 222, 112), 0.47619

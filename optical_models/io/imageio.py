@@ -4,13 +4,12 @@
 so a failure leaves no truncated output. ``read_image`` returns linear float32
 [height, width, 3] (PNG is decoded from sRGB).
 """
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
-from .errors import InputError
+from optical_models.errors import InputError
+from optical_models.io.files import atomic_write
 
 FORMATS = (".exr", ".png")
 
@@ -57,30 +56,16 @@ def _write(path, image):
 def write_image(path, image):
     """Write a linear image to ``path`` (.exr linear, .png sRGB 8-bit), atomically."""
     path = check_output_path(path)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        _write(pathlib.Path(tmp), image)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_write(path, lambda tmp: _write(tmp, image))
 
 
 def save_figure(fig, path, dpi=100):
     """Write a matplotlib figure as PNG atomically (temporary file, then rename) and close it."""
     import matplotlib.pyplot as plt
-    path = pathlib.Path(path)
-    tmp = path.with_name("." + path.name + ".tmp.png")
     try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def read_image(path):

@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from .errors import InputError
+from optical_models.errors import InputError
 
 # sin θ − θ cos θ = θ³ Σ_k BLINN_SERIES[k] θ^(2k) (Taylor), used where the closed
 # form cancels (small θ); the next term is below 6e-9 relative for θ < 1.
@@ -123,7 +123,7 @@ def furnace(L_env):
 def _positive_cosine(name, value):
     value = np.asarray(value, dtype=np.float64)
     if np.any(~(value > 0)) or np.any(value > 1):
-        raise InputError("optical_models.reference: field %r: %s must lie in (0, 1]"
+        raise InputError("optical_models.physics.reference: field %r: %s must lie in (0, 1]"
                          % (name, np.array2string(value, threshold=5)))
     return value
 

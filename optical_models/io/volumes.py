@@ -32,12 +32,12 @@ import importlib.resources
 import os
 import re
 import struct
-import tempfile
 import zlib
 
 import numpy as np
 
-from .errors import InputError
+from optical_models.errors import InputError
+from optical_models.io.files import atomic_write
 
 RAW_DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float16", "float32", "float64")
 EXTENSIONS = (".vol", ".nrrd", ".nhdr", ".raw", ".raw.gz", ".npy")
@@ -400,9 +400,8 @@ def save_volume(path, vol):
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise _error(name, "path", path, "is in a folder that does not exist")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
+    def write(tmp):
+        with open(tmp, "wb") as f:
             if ext == ".vol":
                 _write_vol(f, vol)
             else:
@@ -410,10 +409,7 @@ def save_volume(path, vol):
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    atomic_write(path, write)
 
 
 def default_volume():

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from .errors import InputError
+from optical_models.errors import InputError
 
 MODELS = {
     "dvr_absorption": "absorption only: background through black smoke, I = I0*T",

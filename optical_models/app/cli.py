@@ -15,7 +15,7 @@ import argparse
 import pathlib
 import sys
 
-from .errors import InputError
+from optical_models.errors import InputError
 
 
 def _parse_defines(items):
@@ -29,9 +29,9 @@ def _parse_defines(items):
 
 
 def _volume_scene(args, model):
-    from . import scene as scene_mod
-    from .transfer import TransferFunction
-    from .volumes import load_volume
+    from optical_models.app import scene as scene_mod
+    from optical_models.physics.transfer import TransferFunction
+    from optical_models.io.volumes import load_volume
     vol = load_volume(args.volume, sizes=args.sizes, dtype=args.dtype, spacing=args.spacing)
     tf = (TransferFunction.from_json(args.transfer_function) if args.transfer_function
           else TransferFunction.for_volume(vol))
@@ -41,7 +41,8 @@ def _volume_scene(args, model):
 
 def cmd_render(args):
     import mitsuba as mi
-    from . import imageio, render
+    from optical_models.io import imageio
+    from optical_models.app import render
     out = imageio.check_output_path(args.output)
     if bool(args.scene) == bool(args.volume):
         raise InputError("render: give either SCENE.xml or --volume FILE")
@@ -83,7 +84,8 @@ def _coerce(value):
 
 def cmd_compare(args):
     import json
-    from . import compare, render
+    from optical_models.app import compare
+    from optical_models.app import render
     scene = render.load_scene(args.scene, _parse_defines(args.define))
     if args.output:
         out = pathlib.Path(args.output)
@@ -124,7 +126,7 @@ def cmd_compare(args):
 
 
 def cmd_models(args):
-    from . import render
+    from optical_models.app import render
     available = set(render.available_models())
     for name, line in render.MODELS.items():
         if name in available:
@@ -135,7 +137,7 @@ def cmd_models(args):
 
 
 def cmd_demo(args):
-    from .demo import run_demo
+    from optical_models.app.demo import run_demo
     run_demo(pathlib.Path(args.out), spp=args.spp, size=args.size)
     return 0
 
@@ -180,9 +182,9 @@ def build_parser():
     c.add_argument("-q", "--quiet", action="store_true")
     c.set_defaults(func=cmd_compare)
 
-    from .fit import add_fit_parser
+    from optical_models.fitting.fit import add_fit_parser
     add_fit_parser(sub)
-    from benchmarks.bench import add_bench_parser
+    from optical_models.app.bench import add_bench_parser
     add_bench_parser(sub)
 
     m = sub.add_parser("models", help="list the registered models")
@@ -200,7 +202,7 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        from .variant import use
+        from optical_models.variant import use
         use(args.variant)
         return args.func(args)
     except InputError as e:
@@ -212,7 +214,7 @@ def main(argv=None):
     except Exception as e:
         if args.debug:
             raise
-        from .variant import VariantError
+        from optical_models.variant import VariantError
         if isinstance(e, VariantError):
             print("optical-models: error: %s" % e, file=sys.stderr)
             return 2

@@ -43,7 +43,7 @@ def report_png(path, panels, error_image, title):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from .imageio import linear_to_srgb, save_figure
+    from optical_models.io.imageio import linear_to_srgb, save_figure
     n = len(panels) + 1
     fig, axes = plt.subplots(1, n, figsize=(3.4 * n, 3.6), squeeze=False)
     for ax, (label, image) in zip(axes[0], panels):
@@ -66,7 +66,7 @@ def ladder(scene, spp=64, progress=False):
     Shares are the mean of each rung-to-rung difference divided by the mean
     of the last rung (so they sum to 1 with the background share).
     """
-    from .render import make_integrator, render
+    from optical_models.app.render import make_integrator, render
     rungs = []
     for label, name, params in LADDER:
         image, seconds = render(scene, integrator=make_integrator(name, params), spp=spp,

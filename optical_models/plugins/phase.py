@@ -16,14 +16,14 @@ u < 1/2 and on sqrt(1 − F) for u >= 1/2 (both regular at their end point), wit
 a uniform azimuth; the returned pdf is the value, so the weight is exactly 1.
 
 The numpy versions (``blinn_numpy``, ``hg_numpy``) live in
-``optical_models.reference`` so that they import without a Mitsuba variant.
+``optical_models.physics.reference`` so that they import without a Mitsuba variant.
 """
 import math
 
 import drjit as dr
 import mitsuba as mi
 
-from .reference import BLINN_CDF_SERIES, BLINN_NORM, BLINN_SERIES, blinn_numpy, hg_numpy, horner
+from optical_models.physics.reference import BLINN_CDF_SERIES, BLINN_NORM, BLINN_SERIES, blinn_numpy, hg_numpy, horner
 
 __all__ = ["BlinnPhase", "register", "blinn_numpy", "hg_numpy"]
 

@@ -31,8 +31,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .errors import InputError
-from .transfer import CHANNELS, TransferFunction, check_grey, to_spectrum
+from optical_models.errors import InputError
+from optical_models.physics.transfer import CHANNELS, TransferFunction, check_grey, to_spectrum
 
 QUANTITIES = ("sigma_t", "albedo", "emission")
 DEFAULTS = {"sigma_t": 1.0, "albedo": 0.75, "emission": 0.0}

@@ -38,13 +38,12 @@ import json
 import math
 import os
 import pathlib
-import tempfile
 
 import numpy as np
 
-from .errors import InputError
+from optical_models.errors import InputError
 
-PRESET_DIR = pathlib.Path(__file__).resolve().parent / "presets"
+PRESET_DIR = pathlib.Path(__file__).resolve().parents[1] / "presets"
 CHANNELS = ("tau", "albedo", "emission")
 SELECT_CHAIN = 16   # eval() finds the segment with selects up to this many points, else binary search
 
@@ -352,17 +351,9 @@ class TransferFunction:
         return cls.loads(text, path.name)
 
     def to_json(self, path):
-        """Write atomically (temporary file in the same folder, then rename)."""
-        path = pathlib.Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix="." + path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as fh:
-                fh.write(self.dumps() + "\n")
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        """Write atomically (``optical_models.io.files``)."""
+        from optical_models.io.files import atomic_write_text
+        atomic_write_text(path, self.dumps())
 
     @classmethod
     def preset(cls, name, field_range=None):

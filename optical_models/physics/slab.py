@@ -11,7 +11,7 @@ measured radiance I equals van de Hulst's reflection/transmission function
 
 Radiance leaving the slab at cosine mu (direction (sqrt(1-mu²) cos dphi,
 sqrt(1-mu²) sin dphi, ±mu), + above / - below; the conventions of
-``optical_models.reference.scatter_cosine``) is measured with an orthographic
+``optical_models.physics.reference.scatter_cosine``) is measured with an orthographic
 camera looking at the slab centre; every pixel is an independent estimate of
 the same laterally uniform value, so the result is the pixel mean and its
 standard error std/sqrt(pixels).
@@ -39,7 +39,7 @@ import math
 
 import numpy as np
 
-from .errors import InputError
+from optical_models.errors import InputError
 
 # Published values (mu0 = 0.1 unless noted).
 # DISORT test problem 1 = van de Hulst (1980) Table 12, isotropic: upward radiance at the top.
@@ -58,17 +58,17 @@ FOOTPRINT = 1e-3     # sensor half-size in thicknesses
 
 def _check(tau0, albedo, mu0, mu=None, side="top", thickness=1.0, width=1.0, footprint=1.0):
     if not tau0 > 0:
-        raise InputError("optical_models.slab: field 'tau0': %r must be > 0" % (tau0,))
+        raise InputError("optical_models.physics.slab: field 'tau0': %r must be > 0" % (tau0,))
     if not 0 <= albedo <= 1:
-        raise InputError("optical_models.slab: field 'albedo': %r must lie in [0, 1]" % (albedo,))
+        raise InputError("optical_models.physics.slab: field 'albedo': %r must lie in [0, 1]" % (albedo,))
     for name, v in (("mu0", mu0), ("mu", mu)):
         if v is not None and not 0 < v <= 1:
-            raise InputError("optical_models.slab: field %r: %r must lie in (0, 1]" % (name, v))
+            raise InputError("optical_models.physics.slab: field %r: %r must lie in (0, 1]" % (name, v))
     if side not in ("top", "bottom"):
-        raise InputError("optical_models.slab: field 'side': %r must be 'top' or 'bottom'" % (side,))
+        raise InputError("optical_models.physics.slab: field 'side': %r must be 'top' or 'bottom'" % (side,))
     for name, v in (("thickness", thickness), ("width", width), ("footprint", footprint)):
         if not v > 0:
-            raise InputError("optical_models.slab: field %r: %r must be > 0" % (name, v))
+            raise InputError("optical_models.physics.slab: field %r: %r must be > 0" % (name, v))
 
 
 def _top(side, thickness, top):

@@ -6,9 +6,10 @@ output folder.
 """
 import numpy as np
 
-from . import imageio, render
-from .imageio import save_figure
-from .errors import InputError
+from optical_models.io import imageio
+from optical_models.app import render
+from optical_models.io.imageio import save_figure
+from optical_models.errors import InputError
 
 
 def _contact_sheet(path, images):
@@ -30,9 +31,9 @@ def _contact_sheet(path, images):
 
 def run_demo(out, spp=16, size=256):
     import mitsuba as mi
-    from .scene import scene_for_volume
-    from .transfer import TransferFunction
-    from .volumes import default_volume
+    from optical_models.app.scene import scene_for_volume
+    from optical_models.physics.transfer import TransferFunction
+    from optical_models.io.volumes import default_volume
     out.mkdir(parents=True, exist_ok=True)
     vol = default_volume()
     tf = TransferFunction.for_volume(vol)

@@ -1,0 +1,1 @@
+"""The application: command line, scene building, rendering, comparison, benchmark engine and demo."""

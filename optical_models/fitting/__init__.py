@@ -1,0 +1,1 @@
+"""Inverse rendering: optimistix driving Dr.Jit renders through a JAX bridge."""

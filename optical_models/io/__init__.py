@@ -1,0 +1,1 @@
+"""Files: volumes in and out, images in and out."""

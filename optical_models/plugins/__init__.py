@@ -1,0 +1,1 @@
+"""Mitsuba plugins that are not integrators: the ``dvr`` medium and the ``blinn`` phase function."""
