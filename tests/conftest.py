@@ -4,14 +4,25 @@ import pathlib
 import pytest
 
 import optical_models as om
+from optical_models import data
 
 om.use()
 
-DATA = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# The big volumes of the project's data catalogue: only benchmarks need them, and the one test that
+# checks presets against them skips (with this path in its reason) when they are absent.
+SHARED_DATA = pathlib.Path(os.environ.get("OPTICAL_MODELS_DATA",
+                                          pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 
 
 @pytest.fixture(scope="session")
 def data_dir():
-    if not DATA.is_dir():
-        pytest.skip("shared data folder %s not present" % DATA)
-    return DATA
+    """The volumes shipped in the package (optical_models/data): bucky, neghip, headsq, smoke 2x."""
+    return data.DIR
+
+
+@pytest.fixture(scope="session")
+def shared_data_dir():
+    """The full data catalogue (the big volumes); skips, naming the path, where it is absent."""
+    if not (SHARED_DATA / "README.md").is_file():
+        pytest.skip("big volumes not present: %s (set OPTICAL_MODELS_DATA)" % SHARED_DATA)
+    return SHARED_DATA

@@ -7,7 +7,6 @@ on each of 4 tiles (Bonferroni), two-sided at false-failure rate 1e-4 per
 test (seeds fixed, so a given run either always passes or always fails).
 """
 import math
-import os
 import subprocess
 import sys
 
@@ -132,10 +131,9 @@ def test_single_scatter_slab(shadows, mode, rtol):
     np.testing.assert_allclose(render(scene), expected, rtol=rtol)
 
 
-def test_constant_light_preserves_background():
+def test_constant_light_preserves_background(data_dir):
     """Emission-absorption with C = I0 returns I0 for any tau field (bucky), every quadrature (1e-5)."""
-    vol = om.load_volume(os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data",
-                                      "bucky_32x32x32_uint8.raw"))
+    vol = om.load_volume(str(data_dir / "bucky_32x32x32_uint8.raw"))
     for q in ("riemann", "exact", "linear"):
         med = dvr(vol.data / 32.0, emission=[0.2, 0.5, 0.8])
         img = render(box_scene(ladder("dvr_emission_absorption", quadrature=q), med, env=[0.2, 0.5, 0.8]))

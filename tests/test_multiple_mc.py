@@ -70,9 +70,9 @@ def _grid_medium(sigma_t, albedo=0.9, g=0.3):
 
 @pytest.fixture(scope="module")
 def smoke_grid(data_dir):
-    """The smoke density downsampled 4x to [28, 55, 27, 1]."""
-    raw = np.fromfile(data_dir / "smoke_density_111x222x112_float16.raw", "<f2").astype(np.float32)
-    v = raw.reshape(112, 222, 111)[:112, :220, :108].reshape(28, 4, 55, 4, 27, 4).mean((1, 3, 5))
+    """The smoke density downsampled 4x to [28, 55, 27, 1] (the shipped 2x copy, halved again)."""
+    raw = np.fromfile(data_dir / "smoke_density_55x111x56_float16.raw", "<f2").astype(np.float32)
+    v = raw.reshape(56, 111, 55)[:, :110, :54].reshape(28, 2, 55, 2, 27, 2).mean((1, 3, 5))
     # scale: mean optical depth ~3 along the 2-unit box through occupied columns
     v *= 3.0 / (v.mean() * 2.0)
     return v[..., None]

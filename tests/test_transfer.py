@@ -189,8 +189,22 @@ def _load_raw(data_dir, name):
     return np.frombuffer(raw, dtype).reshape(sizes[::-1]), spacing
 
 
-@pytest.mark.parametrize("name", DATASETS)
+SHIPPED = ["bucky", "neghip", "headsq"]     # in optical_models/data; the others only beside the repository
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_dataset_presets_reach_optical_depth_3_to_10(data_dir, name):
+    _check_optical_depth(data_dir, name)
+
+
+def test_big_dataset_presets_reach_optical_depth_3_to_10(shared_data_dir):
+    """The same for the presets of the big volumes (not shipped: skipped, with the path, without them)."""
+    for name in DATASETS:
+        if name not in SHIPPED:
+            _check_optical_depth(shared_data_dir, name)
+
+
+def _check_optical_depth(data_dir, name):
     """99th percentile of the optical depth of axis-aligned rays through the physical-size volume."""
     data, (sx, sy, sz) = _load_raw(data_dir, name)
     tf = TF.preset(name)
@@ -202,7 +216,7 @@ def test_dataset_presets_reach_optical_depth_3_to_10(data_dir, name):
         tau = tf.eval_numpy(data.astype(np.float64))[0].max(axis=-1)
     depth = np.concatenate([(tau.sum(axis=0) * sz).ravel(), (tau.sum(axis=1) * sy).ravel(),
                             (tau.sum(axis=2) * sx).ravel()])
-    assert 3 <= np.percentile(depth, 99) <= 10
+    assert 3 <= np.percentile(depth, 99) <= 10, name
 
 
 def bad(d, match, source="bad.json"):

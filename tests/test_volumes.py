@@ -1,9 +1,10 @@
-"""Volume I/O: every file of the shared data set, round trips, Mitsuba interop, bad input.
+"""Volume I/O: every volume shipped in optical_models/data, round trips, Mitsuba interop, bad input.
 
 Oracles: the data README's table (sizes, type, spacing, range), pynrrd's own reader, the raw bytes
 via numpy, and Mitsuba (mi.VolumeGrid.write for the .vol byte layout, gridvolume for reading).
-All checks are deterministic; float tolerances are float32 rounding of the .vol bbox (rtol 1e-6).
-smoke.vdb is not read (no OpenVDB reader); it must be refused with a hint.
+Formats no shipped file has (gzip-encoded raw, attached float32 NRRD, .vdb) are written here in
+tmp_path. All checks are deterministic; float tolerances are float32 rounding of the .vol bbox
+(rtol 1e-6). A .vdb is not read (no OpenVDB reader); it must be refused with a hint.
 """
 import gzip
 import os
@@ -15,25 +16,19 @@ import pytest
 import optical_models as om
 from optical_models.io import volumes
 
-# file -> (sizes X Y Z, stored dtype, spacing, (min, max)) as given in /work/shared/data/README.md
+# file -> (sizes X Y Z, stored dtype, spacing, (min, max)) as given in optical_models/data/README.md
 README = {
     "bucky_32x32x32_uint8.nhdr": ((32, 32, 32), "uint8", (1, 1, 1), (0, 255)),
-    "nucleon_41x41x41_uint8.nhdr": ((41, 41, 41), "uint8", (1, 1, 1), (0, 249)),
     "neghip_64x64x64_uint8.nhdr": ((64, 64, 64), "uint8", (1, 1, 1), (0, 255)),
     "headsq_64x64x93_int16.nhdr": ((64, 64, 93), "int16", (3.2, 3.2, 1.5), (0, 3926)),
-    "hydrogen_atom_128x128x128_uint8.nhdr": ((128, 128, 128), "uint8", (1, 1, 1), (0, 250)),
-    "tooth_103x94x161_uint8.nhdr": ((103, 94, 161), "uint8", (1, 1, 1), (0, 255)),
-    "walnut_128x96x114_uint16.nhdr": ((128, 96, 114), "uint16", (1, 1, 1), (0, 22526)),
-    "lidc2_chest_ct_256x256x133_uint8.nhdr": ((256, 256, 133), "uint8", (1.40625, 1.40625, 2.5), (0, 255)),
-    "stent_128x128x256_float32.nrrd": ((128, 128, 256), "float32", (1, 1, 1), (0, 1)),
 }
-SMOKE = "smoke_density_111x222x112_float16.raw"
-NOT_READ = {"README.md", "preview.png", "smoke.vdb"}
+SMOKE = "smoke_density_55x111x56_float16.raw"
+NOT_READ = {"README.md", "__init__.py", "__pycache__"}
 
 
 @pytest.fixture(scope="module")
 def loaded(data_dir):
-    """Each shared file loaded once (lidc2 and stent are the slow ones)."""
+    """Each shipped file loaded once."""
     cache = {}
 
     def get(name, **kw):
@@ -55,7 +50,7 @@ def expect_error(call, name, field, *fragments):
     return msg
 
 
-def test_every_shared_file_is_covered(data_dir):
+def test_every_shipped_file_is_covered(data_dir):
     headered = {n[:-5] for n in README if n.endswith(".nhdr")}
     for path in data_dir.iterdir():
         name = path.name
@@ -64,7 +59,7 @@ def test_every_shared_file_is_covered(data_dir):
 
 
 @pytest.mark.parametrize("name", sorted(README))
-def test_shared_file_matches_readme(loaded, name):
+def test_shipped_file_matches_readme(loaded, name):
     sizes, dtype, spacing, (lo, hi) = README[name]
     vol = loaded(name)
     assert vol.sizes == sizes and vol.data.shape == sizes[::-1] and vol.channels == 1
@@ -77,7 +72,7 @@ def test_shared_file_matches_readme(loaded, name):
 
 @pytest.mark.parametrize("name", sorted(n for n in README if n.endswith(".nhdr")))
 def test_raw_name_inference_matches_header(loaded, data_dir, name):
-    """The .raw (or .raw.gz) next to each .nhdr reads the same by its name alone."""
+    """The .raw next to each .nhdr reads the same by its name alone."""
     header_vol = loaded(name)
     raw = next(p.name for p in data_dir.glob(name[:-5] + ".raw*"))
     raw_vol = loaded(raw)
@@ -87,16 +82,27 @@ def test_raw_name_inference_matches_header(loaded, data_dir, name):
     np.testing.assert_allclose(sum(header_vol.bbox), 0, atol=1e-12)
 
 
-def test_nrrd_against_pynrrd_and_numpy(loaded, data_dir):
+def test_nrrd_against_pynrrd_and_numpy(loaded, data_dir, tmp_path):
     import nrrd
-    stent = loaded("stent_128x128x256_float32.nrrd")
-    reference, _ = nrrd.read(str(data_dir / "stent_128x128x256_float32.nrrd"), index_order="C")
-    np.testing.assert_array_equal(stent.data, reference)
+    # an attached gzip float32 NRRD, as pynrrd writes it (the layout of the catalogue's stent)
+    data = np.random.default_rng(5).random((9, 7, 6)).astype(np.float32)          # [z, y, x]
+    nrrd.write(str(tmp_path / "f.nrrd"), data, {"encoding": "gzip", "space dimension": 3,
+               "space origin": [0, 0, 0], "space directions": np.eye(3)}, index_order="C")
+    vol = om.load_volume(tmp_path / "f.nrrd")
+    reference, _ = nrrd.read(str(tmp_path / "f.nrrd"), index_order="C")
+    np.testing.assert_array_equal(vol.data, reference)
+    assert vol.dtype == "float32" and vol.sizes == (6, 7, 9)
     # 'space origin: (0, 0, 0)' is the first sample's centre: the bbox starts half a voxel below
-    np.testing.assert_allclose(stent.bbox[0], -0.5)
-    lidc = loaded("lidc2_chest_ct_256x256x133_uint8.nhdr")
-    raw = gzip.decompress((data_dir / "lidc2_chest_ct_256x256x133_uint8.raw.gz").read_bytes())
-    np.testing.assert_array_equal(lidc.data, np.frombuffer(raw, np.uint8).reshape(133, 256, 256))
+    np.testing.assert_allclose(vol.bbox[0], -0.5)
+    # a detached header over a gzip-encoded raw, also read by its name alone (the catalogue's lidc2)
+    neghip = loaded("neghip_64x64x64_uint8.nhdr")
+    raw = (data_dir / "neghip_64x64x64_uint8.raw").read_bytes()
+    write(tmp_path, "n_64x64x64_uint8.raw.gz", gzip.compress(raw))
+    header = (data_dir / "neghip_64x64x64_uint8.nhdr").read_text().replace("encoding: raw", "encoding: gzip")
+    path = write(tmp_path, "n.nhdr", header.replace("neghip_64x64x64_uint8.raw", "n_64x64x64_uint8.raw.gz"))
+    np.testing.assert_array_equal(om.load_volume(path).data, neghip.data)
+    np.testing.assert_array_equal(om.load_volume(tmp_path / "n_64x64x64_uint8.raw.gz").data, neghip.data)
+    np.testing.assert_array_equal(neghip.data, np.frombuffer(raw, np.uint8).reshape(64, 64, 64))
     head = loaded("headsq_64x64x93_int16.nhdr")
     raw = np.fromfile(data_dir / "headsq_64x64x93_int16.raw", "<i2").reshape(93, 64, 64)
     np.testing.assert_array_equal(head.data, raw)
@@ -117,16 +123,17 @@ def test_nrrd_written_by_pynrrd(tmp_path, encoding):
 
 
 def test_smoke_raw_with_given_layout(loaded):
-    vol = loaded(SMOKE, sizes=(111, 222, 112), dtype="float16", spacing=0.47619)
-    assert vol.sizes == (111, 222, 112) and vol.dtype == "float16"
-    assert vol.spacing == (0.47619,) * 3
+    vol = loaded(SMOKE, sizes=(55, 111, 56), dtype="float16", spacing=0.95238)
+    assert vol.sizes == (55, 111, 56) and vol.dtype == "float16"
+    assert vol.spacing == (0.95238,) * 3
     lo, hi = vol.value_range
-    assert lo == 0 and abs(hi - 5.71) < 0.01          # README: range 0-5.71
+    assert lo == 0 and abs(hi - 5.39) < 0.01          # README: range 0-5.39
     np.testing.assert_array_equal(vol.data, loaded(SMOKE).data)   # same as inferred from the name
 
 
-def test_vdb_is_refused_with_a_hint(data_dir):
-    expect_error(lambda: om.load_volume(data_dir / "smoke.vdb"), "smoke.vdb", "extension", "OpenVDB")
+def test_vdb_is_refused_with_a_hint(tmp_path):
+    path = write(tmp_path, "smoke.vdb", b" BDV\x00\x00\x00\x00" + bytes(64))   # OpenVDB's magic number
+    expect_error(lambda: om.load_volume(path), "smoke.vdb", "extension", "OpenVDB")
 
 
 def test_vol_round_trip_real_volume(loaded, tmp_path):
@@ -162,8 +169,8 @@ def test_vol_multichannel_round_trip_and_mitsuba_layout(tmp_path):
 
 
 def test_vol_readable_by_gridvolume(loaded, tmp_path):
-    vol = loaded("nucleon_41x41x41_uint8.nhdr")
-    path = tmp_path / "nucleon.vol"
+    vol = loaded("neghip_64x64x64_uint8.nhdr")
+    path = tmp_path / "neghip.vol"
     om.save_volume(path, vol)
     grid = mi.load_dict({"type": "gridvolume", "filename": str(path)})
     np.testing.assert_array_equal(np.array(mi.traverse(grid)["data"]), vol.data[..., None])
@@ -319,9 +326,9 @@ def test_gzip_that_does_not_decompress(tmp_path, data_dir):
     write(tmp_path, "plain.raw", bytes(64))
     path = write(tmp_path, "g.nhdr", NHDR % ("gzip", "plain.raw"))
     expect_error(lambda: om.load_volume(path), "g.nhdr", "encoding", "gzip", "does not decompress")
-    cut = (data_dir / "lidc2_chest_ct_256x256x133_uint8.raw.gz").read_bytes()[:4000]
-    path = write(tmp_path, "cut_256x256x133_uint8.raw.gz", cut)
-    expect_error(lambda: om.load_volume(path), "cut_256x256x133_uint8.raw.gz", "data", "does not decompress")
+    cut = gzip.compress((data_dir / "neghip_64x64x64_uint8.raw").read_bytes())[:4000]
+    path = write(tmp_path, "cut_64x64x64_uint8.raw.gz", cut)
+    expect_error(lambda: om.load_volume(path), "cut_64x64x64_uint8.raw.gz", "data", "does not decompress")
 
 
 def test_raw_only_arguments_are_refused_elsewhere(data_dir):
