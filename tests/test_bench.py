@@ -17,7 +17,7 @@ META_KEYS = {"machine", "cpus", "date", "git_commit", "variant", "sizes", "timin
              "series", "references", "skipped", "default_step"}
 
 
-def test_bench_tiny_run(tmp_path, data_dir):
+def test_bench_tiny_run(tmp_path):
     results = bench.run(["ct_emission"], 8, True, tmp_path, log=lambda m: None, max_points=1)
     data = json.loads((tmp_path / "results" / "bench_ct_emission.json").read_text())
     assert META_KEYS <= set(data)

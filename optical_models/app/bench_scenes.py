@@ -1,7 +1,8 @@
 """The fixed scenes of ``optical-models bench``, one per physics of Max's ladder.
 
 Each scene is a Mitsuba scene dict built by ``om.scene_for_volume`` (its camera
-framing the volume's bounding sphere) from a volume in ``/work/shared/data``:
+framing the volume's bounding sphere) from a volume shipped in ``optical_models/data``
+(so ``optical-models bench`` runs on a clone with nothing beside it):
 
 ``ct_emission``     headsq CT 64x64x93 (3.2x3.2x1.5 mm voxels) with its preset
                     transfer function, albedo set to 0, no light but the constant
@@ -12,7 +13,8 @@ framing the volume's bounding sphere) from a volume in ``/work/shared/data``:
                     (volpath ignores medium emission), lit by one directional light
                     (irradiance 3) on a black background: single scattering with
                     shadows (eq14), I = ∫ a·tau·p·L·T_light·T(0,s) ds.
-``smoke_multiple``  the smoke density 111x222x112 (voxel 0.47619) in Mitsuba's
+``smoke_multiple``  the smoke density, the shipped 2x-downsampled copy 55x111x56
+                    (voxel 0.95238; the catalogue's 111x222x112 at 0.47619), in Mitsuba's
                     ``heterogeneous`` medium, extinction scaled so the mean optical
                     depth of the occupied z-columns is ``SMOKE_TAU``, albedo 0.9,
                     isotropic phase, sun (directional, irradiance 3) + sky
@@ -21,15 +23,15 @@ framing the volume's bounding sphere) from a volume in ``/work/shared/data``:
 ``scene_dict(name, size, data_dir)`` returns the dict (load with mi.load_dict);
 ``SCENES`` describes each one (its physics and what a reference must solve).
 """
-import os
 import pathlib
 
 import numpy as np
 
-DATA = pathlib.Path(os.environ.get("OPTICAL_MODELS_DATA", pathlib.Path(__file__).resolve().parents[3]
-                                   / "shared" / "data"))
-SMOKE_FILE = "smoke_density_111x222x112_float16.raw"
-SMOKE_SIZES, SMOKE_SPACING = (111, 222, 112), 0.47619
+from optical_models import data
+
+DATA = data.DIR
+SMOKE_FILE = "smoke_density_55x111x56_float16.raw"
+SMOKE_SIZES, SMOKE_SPACING = (55, 111, 56), 0.95238
 SMOKE_TAU, SMOKE_ALBEDO = 10.0, 0.9
 SKY = [0.24, 0.27, 0.33]
 SUN = {"type": "directional", "direction": [-0.4, -1.0, -0.6], "irradiance": {"type": "rgb", "value": [3.0] * 3}}
@@ -118,5 +120,5 @@ def scene_dict(name, size=128, data_dir=DATA):
     if name not in BUILDERS:
         raise InputError("bench: scene %r is not one of %s" % (name, ", ".join(BUILDERS)))
     if not (pathlib.Path(data_dir) / "README.md").is_file():
-        raise InputError("bench: data directory %s not found (set OPTICAL_MODELS_DATA)" % data_dir)
+        raise InputError("bench: data directory %s not found" % data_dir)
     return BUILDERS[name](int(size), data_dir)

@@ -2,9 +2,4 @@
 volume (bucky) and the small volumes the tests, the demo and ``optical-models bench`` read."""
 import pathlib
 
-DIR = pathlib.Path(__file__).resolve().parent
-
-
-def path(name):
-    """The path of shipped file ``name`` (e.g. ``"neghip_64x64x64_uint8.nhdr"``)."""
-    return DIR / name
+DIR = pathlib.Path(__file__).resolve().parent     # the folder holding them
