@@ -6,6 +6,7 @@ Formats no shipped file has (gzip-encoded raw, attached float32 NRRD, .vdb) are 
 tmp_path. All checks are deterministic; float tolerances are float32 rounding of the .vol bbox
 (rtol 1e-6). A .vdb is not read (no OpenVDB reader); it must be refused with a hint.
 """
+import errno
 import gzip
 import os
 
@@ -351,15 +352,15 @@ def test_failed_save_leaves_no_file(tmp_path, monkeypatch):
 
     def broken(f, vol):
         f.write(b"VOL\x03partial")
-        raise OSError("disk full")
-    monkeypatch.setattr(volumes, "_write_vol", broken)
-    with pytest.raises(OSError, match="disk full"):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(volumes, "write_vol", broken)
+    with pytest.raises(om.InputError, match="v.vol: cannot be written: No space left on device"):
         om.save_volume(tmp_path / "v.vol", vol)
     assert os.listdir(tmp_path) == []
     monkeypatch.undo()
     om.save_volume(tmp_path / "v.vol", vol)
     before = (tmp_path / "v.vol").read_bytes()
-    monkeypatch.setattr(volumes, "_write_vol", broken)
-    with pytest.raises(OSError):
+    monkeypatch.setattr(volumes, "write_vol", broken)
+    with pytest.raises(om.InputError):
         om.save_volume(tmp_path / "v.vol", om.Volume(np.zeros((3, 3, 3), np.float32)))
     assert os.listdir(tmp_path) == ["v.vol"] and (tmp_path / "v.vol").read_bytes() == before

@@ -1,26 +1,39 @@
-"""Image files: linear EXR (OpenEXR) and sRGB PNG, written atomically.
+"""Image files: linear EXR (OpenEXR) and sRGB PNG, written atomically and verified.
 
-``write_image`` renders to a temporary file beside the target and renames it,
-so a failure leaves no truncated output. ``read_image`` returns linear float32
-[height, width, 3] (PNG is decoded from sRGB).
+``write_image`` writes through ``files.atomic_write``: a temporary file beside
+the target, re-read before it is renamed (an EXR must give back the same
+pixels, a PNG its signature and width x height), so a failure (a full disk
+included) leaves no file. An image with NaN or Inf values is refused (one
+line: how many, and the first pixel), never written silently. ``read_image``
+returns linear float32 [height, width, 3] (PNG is decoded from sRGB).
 """
 import pathlib
+import struct
 
 import numpy as np
 
 from optical_models.errors import InputError
+from optical_models.io import files
 from optical_models.io.files import atomic_write
 
 FORMATS = (".exr", ".png")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def check_output_path(path):
-    path = pathlib.Path(path)
-    if path.suffix.lower() not in FORMATS:
-        raise InputError("%s: output format %r is not supported (use .exr or .png)" % (path, path.suffix))
-    if not path.parent.exists():
-        raise InputError("%s: output directory %s does not exist" % (path, path.parent))
-    return path
+    """An .exr or .png path that can be written (refused before rendering otherwise)."""
+    return files.check_output_path(path, FORMATS, "output")
+
+
+def check_finite(path, image):
+    """Refuse an image with NaN or Inf values (naming how many and the first pixel)."""
+    a = np.asarray(image)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        y, x = (int(i) for i in np.argwhere(bad)[0][:2])
+        raise InputError("%s: the image has %d non-finite values (NaN or Inf) of %d, the first at pixel "
+                         "(x %d, y %d); not written (a scene value that is NaN or overflows float32?)"
+                         % (path, int(bad.sum()), a.size, x, y))
 
 
 def linear_to_srgb(x):
@@ -53,19 +66,47 @@ def _write(path, image):
         matplotlib.image.imsave(str(path), rgb8, format="png")
 
 
+def _verify(tmp, rgb):
+    """The written file reads back: an EXR the same pixels, a PNG its signature and size."""
+    h, w = rgb.shape[:2]
+    if tmp.suffix.lower() == ".exr":
+        back = read_image(tmp)
+        if back.shape != rgb.shape or not np.array_equal(back, rgb):
+            raise ValueError("EXR reads back %s, not the %s image written" % (back.shape, rgb.shape))
+        return
+    with open(tmp, "rb") as f:
+        head = f.read(24)
+    if head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise ValueError("no PNG header")
+    width, height = struct.unpack(">II", head[16:24])
+    if (width, height) != (w, h):
+        raise ValueError("PNG header says %dx%d, not %dx%d" % (width, height, w, h))
+    back = read_image(tmp)
+    if back.shape != rgb.shape:
+        raise ValueError("PNG decodes to %s" % (back.shape,))
+
+
 def write_image(path, image):
-    """Write a linear image to ``path`` (.exr linear, .png sRGB 8-bit), atomically."""
+    """Write a finite linear image to ``path`` (.exr linear, .png sRGB 8-bit), atomically, verified."""
     path = check_output_path(path)
-    return atomic_write(path, lambda tmp: _write(tmp, image))
+    rgb = _rgb(image)
+    check_finite(path, rgb)
+    return atomic_write(path, lambda tmp: _write(tmp, rgb), lambda tmp: _verify(tmp, rgb))
 
 
 def save_figure(fig, path, dpi=100):
     """Write a matplotlib figure as PNG atomically (temporary file, then rename) and close it."""
     import matplotlib.pyplot as plt
     try:
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"), _verify_png_header)
     finally:
         plt.close(fig)
+
+
+def _verify_png_header(tmp):
+    with open(tmp, "rb") as f:
+        if f.read(8) != _PNG_SIGNATURE:
+            raise ValueError("no PNG header")
 
 
 def read_image(path):
