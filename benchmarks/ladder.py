@@ -52,7 +52,6 @@ import os
 import pathlib
 import platform
 import subprocess
-import sys
 import time
 
 import numpy as np
@@ -297,8 +296,7 @@ def target_128():
 
 
 def memory():
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_ladder_gradients import adjoint_peak_rss
+    from benchmarks.adjoint_memory import adjoint_peak_rss
     return {str(n): adjoint_peak_rss(n) for n in (64, 1024)}
 
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from optical_models.app.render import plugin_exists
-from test_ladder_gradients import KEY, RES, check_gradient, grad_scene, random_medium
+from helpers import KEY, RES, check_gradient, grad_scene, random_medium
 
 SOLVERS = ["dvr_pn", "dvr_discrete_ordinates", "dvr_zonal"]
 # P-N in the default suite (~40 s); ordinates and zonal take 2-4 min here (JAX tracing of the

@@ -18,64 +18,11 @@ from scipy import stats
 
 import optical_models as om
 from optical_models.physics import reference as ref
+from helpers import T, box_scene, dvr, grid, ladder, render
 
-T = mi.ScalarTransform4f
 ALPHA = 1e-4          # false-failure rate of each statistical test
 
 
-def grid(values, lo=(-1, -1, -1), hi=(1, 1, 1)):
-    """gridvolume over the box [lo, hi] from a [z, y, x] (or [z, y, x, C]) array or a constant."""
-    a = np.asarray(values, np.float32)
-    if a.ndim == 0:
-        a = np.full((2, 2, 2, 1), a, np.float32)
-    elif a.ndim == 1:
-        a = np.broadcast_to(a, (2, 2, 2, a.shape[0])).copy()
-    elif a.ndim == 3:
-        a = a[..., None]
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    return {"type": "gridvolume", "data": mi.TensorXf(a),
-            "to_world": T().translate(lo.tolist()).scale((hi - lo).tolist())}
-
-
-def dvr(sigma_t, albedo=0.5, emission=0.0, lo=(-1, -1, -1), hi=(1, 1, 1), **extra):
-    m = {"type": "dvr", "sigma_t": grid(sigma_t, lo, hi), "albedo": albedo, "emission": emission}
-    m.update(extra)
-    return m
-
-
-def box_scene(integrator, medium, res=8, lo=(-1, -1, -1), hi=(1, 1, 1), env=1.0, light=None,
-              view=0.25, origin=(0, 0, 4), direction=(0, 0, -1), sensor_medium=False, spp=1,
-              extra_shapes=None):
-    """An orthographic camera looking along ``direction`` at a null-BSDF box holding ``medium``."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    o = np.asarray(origin, float)
-    sensor = {"type": "orthographic",
-              "to_world": T().look_at(origin=o.tolist(), target=(o + direction).tolist(),
-                                      up=[0, 1, 0] if abs(direction[1]) < 0.9 else [1, 0, 0]).scale([view, view, 1]),
-              "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"},
-                       "pixel_format": "rgb"},
-              "sampler": {"type": "independent", "sample_count": spp}}
-    medium = dict(medium, id="med")
-    if sensor_medium:
-        sensor["medium"] = {"type": "ref", "id": "med"}
-        sensor["near_clip"] = 1e-6
-    d = {"type": "scene", "integrator": integrator, "sensor": sensor,
-         "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": medium,
-                 "to_world": T().translate(((lo + hi) / 2).tolist()).scale(((hi - lo) / 2).tolist())}}
-    if env is not None:
-        d["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": np.broadcast_to(env, 3).tolist()}}
-    if light is not None:
-        d["light"] = light
-    d.update(extra_shapes or {})
-    return mi.load_dict(d)
-
-
-def render(scene, spp=1, seed=0):
-    return np.array(mi.render(scene, spp=spp, seed=seed), np.float64)
-
-
-def ladder(name, **params):
-    return dict({"type": name, "rr_threshold": 0.0}, **params)
 
 
 # ------------------------------------------------------------------ closed forms

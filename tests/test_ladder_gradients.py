@@ -7,83 +7,14 @@ render(seed) share ray positions). Tolerance: |AD - FD| <= 2e-2·|FD| + 2e-3
 gradient entries. Memory: the adjoint's peak RSS must not grow with the
 number of steps (64 vs 1024 steps, separate processes, < 10% growth + 64 MiB).
 """
-import json
-import os
-import subprocess
-import sys
-
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
 
 import optical_models as om
-from test_ladder import T, grid
-
-RES = 8
-
-
-def grad_scene(integrator, medium, light=True, env=True):
-    d = {"type": "scene", "integrator": dict({"rr_threshold": 0.0, "step_size": 0.1}, **integrator),
-         "sensor": {"type": "perspective", "fov": 40,
-                    "to_world": T().look_at(origin=[1, 2, 5], target=[0, 0, 0], up=[0, 1, 0]),
-                    "film": {"type": "hdrfilm", "width": RES, "height": RES, "rfilter": {"type": "box"}},
-                    "sampler": {"type": "independent", "sample_count": 1}},
-         "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": medium}}
-    if env:
-        d["env"] = {"type": "constant", "radiance": 0.5}
-    if light:
-        d["light"] = {"type": "directional", "direction": [0.3, -1, -0.2], "irradiance": 2.0}
-    return mi.load_dict(d)
-
-
-def random_medium(kind="dvr", scale=1.0):
-    rng = np.random.default_rng(1)
-    st = rng.uniform(0.2, 1.5, (4, 4, 4, 1)) * scale
-    if kind == "heterogeneous":
-        return {"type": "heterogeneous", "sigma_t": grid(st), "albedo": grid(rng.uniform(0.2, 0.9, (4, 4, 4, 1)))}
-    return {"type": "dvr", "sigma_t": grid(st), "albedo": grid(rng.uniform(0.2, 0.9, (4, 4, 4, 1))),
-            "emission": grid(rng.uniform(0.1, 1, (4, 4, 4, 3)))}
-
-
-def check_gradient(scene, key, n_check=4, forward=True):
-    integ = scene.integrator()
-    params = mi.traverse(scene)
-    w = mi.TensorXf(np.random.default_rng(2).uniform(0, 1, (RES, RES, 3)).astype(np.float32))
-    x0 = np.array(params[key].numpy() if hasattr(params[key], "numpy") else params[key], np.float32)
-    dr.enable_grad(params[key])
-    params.update()
-    integ.render_backward(scene, params, w, seed=3, spp=1)
-    g = dr.grad(params[key]).numpy().ravel()
-    dr.disable_grad(params[key])
-    assert np.all(np.isfinite(g))
-    x = x0.ravel()
-    top = np.argsort(-np.abs(g))[:n_check]
-    for i in top:
-        vals = []
-        for s in (1, -1):
-            xx = x.copy()
-            xx[i] += s * 1e-2
-            params[key] = type(params[key])(xx.reshape(x0.shape))
-            params.update()
-            vals.append(dr.sum(w.array * integ.render(scene, seed=3, spp=1).array)[0])
-        fd = (vals[0] - vals[1]) / 2e-2
-        assert abs(g[i] - fd) <= 2e-2 * abs(fd) + 2e-3, (key, i, g[i], fd)
-    params[key] = type(params[key])(x0)
-    params.update()
-    if forward:
-        dr.enable_grad(params[key])
-        params.update()
-        tangent = np.zeros_like(x)
-        tangent[top[0]] = 1
-        dr.set_grad(params[key], type(params[key])(tangent.reshape(x0.shape)))
-        gi = integ.render_forward(scene, params, seed=3, spp=1)
-        fwd = dr.sum(w.array * gi.array)[0]
-        dr.disable_grad(params[key])
-        assert abs(fwd - g[top[0]]) <= 1e-3 * abs(g[top[0]]) + 1e-5, (fwd, g[top[0]])
-
-
-KEY = "box.interior_medium.%s.data"
+from benchmarks.adjoint_memory import adjoint_peak_rss
+from helpers import KEY, RES, check_gradient, grad_scene, grid, random_medium
 
 
 @pytest.mark.parametrize("quadrature", ["riemann", "exact", "linear"])
@@ -140,30 +71,6 @@ def test_extreme_tau_gradients_finite(scale, quadrature):
     scene.integrator().render_backward(scene, params, mi.TensorXf(np.ones((RES, RES, 3), np.float32)), seed=1)
     for key in (KEY % "sigma_t", KEY % "albedo", KEY % "emission"):
         assert np.all(np.isfinite(dr.grad(params[key]).numpy())), key
-
-
-MEMORY = r"""
-import resource, sys, json, numpy as np
-import optical_models as om
-om.use()
-import mitsuba as mi, drjit as dr
-sys.path.insert(0, sys.argv[2])
-from test_ladder_gradients import grad_scene, random_medium, KEY
-steps = int(sys.argv[1])
-scene = grad_scene({"type": "dvr_emission_absorption", "quadrature": "linear", "step_size": 4.0 / steps},
-                   random_medium(), light=False)
-params = mi.traverse(scene)
-dr.enable_grad(params[KEY % "sigma_t"]); params.update()
-scene.integrator().render_backward(scene, params, mi.TensorXf(np.ones((8, 8, 3), np.float32)), seed=1, spp=64)
-dr.eval(dr.grad(params[KEY % "sigma_t"]))
-print(json.dumps({"steps": steps, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
-"""
-
-
-def adjoint_peak_rss(steps):
-    out = subprocess.run([sys.executable, "-c", MEMORY, str(steps), os.path.dirname(__file__)],
-                         capture_output=True, text=True, timeout=600)
-    return json.loads(out.stdout.strip().splitlines()[-1])["peak_rss_mib"]
 
 
 def test_adjoint_memory_constant_in_steps():

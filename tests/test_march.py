@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from integrators import march
-from test_ladder import box_scene, dvr, ladder, render
+from helpers import box_scene, dvr, ladder, render
 
 Z = 64                       # grid cells along z over [-1, 1]
 

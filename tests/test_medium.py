@@ -10,35 +10,8 @@ import pytest
 from optical_models.errors import InputError
 from optical_models.plugins.medium import DVRMedium
 from optical_models.physics.transfer import TransferFunction as TF
-
-RNG = np.random.default_rng(11)
-CUBE = mi.ScalarTransform4f().translate([-1, -1, -1]).scale([2, 2, 2])     # exactly the [-1, 1]^3 cube
-ODD = mi.ScalarTransform4f().translate([-0.9, -1.1, -1.3]).scale([1.7, 2.3, 2.9])
-
-
-def grid(data, to_world=CUBE):
-    return {"type": "gridvolume", "data": mi.TensorXf(np.asarray(data, np.float32)), "to_world": to_world}
-
-
-SIGMA1 = RNG.random((6, 5, 4, 1)) * 2
-SIGMA3 = RNG.random((6, 5, 4, 3)) * 2
-ALBEDO3 = RNG.random((6, 5, 4, 3))
-EMISSION3 = RNG.random((6, 5, 4, 3))
-
-
-def scene(medium, integrator="volpath", depth=3, spp=8):
-    return {"type": "scene",
-            "integrator": {"type": integrator, "max_depth": depth},
-            "sensor": {"type": "perspective", "fov": 40,
-                       "to_world": mi.ScalarTransform4f().look_at([0, 0.5, 5], [0, 0, 0], [0, 1, 0]),
-                       "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
-                       "sampler": {"type": "independent", "sample_count": spp}},
-            "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.8, 0.9, 1.0]}},
-            "sun": {"type": "directional", "direction": [0.3, -1, -0.2],
-                    "irradiance": {"type": "rgb", "value": [3, 2.5, 2]}},
-            "med": medium,
-            "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "med"}}}
-
+from helpers import (ALBEDO3, EMISSION3, MEDIUM_RNG as RNG, ODD, SIGMA1, SIGMA3, medium_grid as grid,
+                     medium_scene as scene)
 
 CASES = {
     "sigma1_albedo3_hg": lambda: {"sigma_t": grid(SIGMA1), "albedo": grid(ALBEDO3), "scale": 1.5,
@@ -299,7 +272,7 @@ import sys, numpy as np, optical_models as om
 om.use(sys.argv[1])
 import mitsuba as mi
 sys.path.insert(0, sys.argv[2])
-from test_medium import scene, grid, SIGMA1, ALBEDO3
+from helpers import medium_scene as scene, medium_grid as grid, SIGMA1, ALBEDO3
 albedo = ALBEDO3[..., :1] if mi.is_spectral else ALBEDO3
 imgs = [mi.render(mi.load_dict(scene({"type": t, "sigma_t": grid(SIGMA1), "albedo": grid(albedo)})), seed=1).numpy()
         for t in ("heterogeneous", "dvr")]
