@@ -33,8 +33,11 @@ JSON format (file extension .json; see presets/README.md)::
 
 ``tau``/``alpha``, ``albedo`` and ``emission`` are a scalar (grey) or [r, g, b];
 ``albedo`` and ``emission`` default to 0. Positions lie inside field_range.
+tau and emission are at most ``MAX_VALUE``, and a function has at most
+``optical_models.io.transfer_json.MAX_POINTS`` points (``max_points=``). Reading
+and writing the JSON (budgets, atomic verified writes) is
+``optical_models.io.transfer_json``.
 """
-import json
 import math
 import os
 import pathlib
@@ -42,16 +45,30 @@ import pathlib
 import numpy as np
 
 from optical_models.errors import InputError
+from optical_models.io import transfer_json
+from optical_models.io.transfer_json import where as _where
 
 PRESET_DIR = pathlib.Path(__file__).resolve().parents[1] / "presets"
 CHANNELS = ("tau", "albedo", "emission")
 SELECT_CHAIN = 16   # eval() finds the segment with selects up to this many points, else binary search
+MAX_VALUE = 1e15    # largest tau and emission: float32 keeps C*tau (<= 1e30) and its sums along a ray finite
+
+
+def _floats(value, source, field):
+    """``value`` as a float64 array, or an InputError naming the field (strings, None, objects)."""
+    if value is None or isinstance(value, (str, bytes)):
+        raise InputError("%s: %r is not a number or a list of numbers" % (_where(source, field), value))
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError("%s: %r is not a number or a list of numbers" % (_where(source, field), value)) from None
 
 
 def opacity_to_extinction(alpha, distance):
     """tau = -log1p(-alpha) / l, in float64; alpha must lie in [0, 1)."""
-    alpha = np.asarray(alpha, dtype=np.float64)
-    if not (distance > 0 and math.isfinite(distance)):
+    alpha = _floats(alpha, "", "alpha")
+    distance = float(_floats(distance, "", "opacity_distance")) if np.ndim(distance) == 0 else distance
+    if not (isinstance(distance, float) and distance > 0 and math.isfinite(distance)):
         raise InputError("field 'opacity_distance': %r must be a positive finite length" % (distance,))
     if np.any(~np.isfinite(alpha)) or np.any(alpha < 0) or np.any(alpha >= 1):
         bad = alpha[~(np.isfinite(alpha) & (alpha >= 0) & (alpha < 1))].ravel()[0]
@@ -64,13 +81,9 @@ def extinction_to_opacity(tau, distance):
     return -np.expm1(-np.asarray(tau, dtype=np.float64) * distance)
 
 
-def _where(source, field):
-    return "%s: field '%s'" % (source, field) if source else "field '%s'" % field
-
-
 def _per_point(value, k, source, field):
     """Control values as float64 [K, 3] from a scalar, [K] (grey per point), [1, 3] (one RGB) or [K, 3]."""
-    arr = np.asarray(value, dtype=np.float64)
+    arr = _floats(value, source, field)
     if arr.ndim == 0:
         arr = np.full((k, 3), float(arr))
     elif arr.shape == (k,):
@@ -89,31 +102,16 @@ def _compact(rgb):
     return rgb[0] if rgb[0] == rgb[1] == rgb[2] else rgb
 
 
-def _rgb(value, source, field):
-    """A scalar or [r, g, b] as a float64 array of shape (3,)."""
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError("%s: %r is not a number or [r, g, b]" % (_where(source, field), value)) from None
-    if arr.shape == ():
-        arr = np.full(3, float(arr))
-    if arr.shape != (3,):
-        raise InputError("%s: %r must be a scalar or 3 values [r, g, b]" % (_where(source, field), value))
-    if not np.all(np.isfinite(arr)):
-        raise InputError("%s: %r is not finite" % (_where(source, field), value))
-    return arr
-
-
 class TransferFunction:
     """Piecewise-linear transfer function (see the module docstring)."""
 
     def __init__(self, x, tau, albedo=0.0, emission=0.0, field_range=None, name="transfer_function",
-                 unit="extinction", opacity_distance=None, source=""):
+                 unit="extinction", opacity_distance=None, source="", max_points=None):
         """Control positions ``x`` [K] (strictly increasing) and values ``tau``, ``albedo``,
         ``emission``, each a scalar, [K] (grey per point), [1, 3] (one RGB) or [K, 3].
         ``field_range`` defaults to (x_0, x_{K-1}); ``unit``/``opacity_distance`` only record how
         the function was authored (``to_json`` writes it back that way); ``source`` names the file
-        in error messages."""
+        in error messages; ``max_points`` is the point budget (default transfer_json.MAX_POINTS)."""
         if unit not in ("extinction", "opacity"):
             raise InputError("%s: %r must be 'extinction' or 'opacity'" % (_where(source, "unit"), unit))
         if unit == "opacity" and not (isinstance(opacity_distance, (int, float)) and opacity_distance > 0
@@ -124,15 +122,19 @@ class TransferFunction:
         self.unit = unit
         self.opacity_distance = opacity_distance
         self._source = source
-        x = np.atleast_1d(np.asarray(x, dtype=np.float64))
+        x = np.atleast_1d(_floats(x, source, "x"))
         k = len(x)
         if x.ndim != 1 or k == 0:
-            raise InputError("%s: need at least one control position" % _where(source, "points"))
+            raise InputError("%s: shape %s; need a non-empty 1-D list of control positions"
+                             % (_where(source, "x"), x.shape))
+        transfer_json.check_point_count(k, source, max_points)
         vals = {key: _per_point(v, k, source, key)
                 for key, v in (("tau", tau), ("albedo", albedo), ("emission", emission))}
         self.x = x
-        self.field_range = (float(x[0]), float(x[-1])) if field_range is None else \
-            (float(field_range[0]), float(field_range[1]))
+        fr = (x[0], x[-1]) if field_range is None else _floats(field_range, source, "field_range")
+        if np.shape(fr) != (2,):
+            raise InputError("%s: %r must be (lo, hi)" % (_where(source, "field_range"), field_range))
+        self.field_range = (float(fr[0]), float(fr[1]))
         self._tau, self._albedo, self._emission = vals["tau"], vals["albedo"], vals["emission"]
         self._dr = None
         self._validate()
@@ -141,8 +143,10 @@ class TransferFunction:
     def from_opacity(cls, x, alpha, opacity_distance, albedo=0.0, emission=0.0, field_range=None,
                      name="transfer_function"):
         """Authored as opacity alpha per distance l: tau = -log1p(-alpha) / l exactly (alpha < 1)."""
-        tau = opacity_to_extinction(alpha, float(opacity_distance))
-        return cls(x, tau, albedo, emission, field_range, name, "opacity", float(opacity_distance))
+        distance = float(_floats(opacity_distance, "", "opacity_distance")) if np.ndim(opacity_distance) == 0 \
+            else opacity_distance
+        tau = opacity_to_extinction(alpha, distance)
+        return cls(x, tau, albedo, emission, field_range, name, "opacity", distance)
 
     # ------------------------------------------------------------------ validation
     def _validate(self):
@@ -159,12 +163,12 @@ class TransferFunction:
             if k and not (xk > x[k - 1] and np.float32(xk) > np.float32(x[k - 1])):
                 raise InputError("%s: %r is not greater than the previous position %r (positions must be "
                                  "strictly increasing, also in float32)" % (_where(src, f), xk, float(x[k - 1])))
-        for key, arr, lo_v, hi_v in (("tau", self._tau, 0.0, np.inf), ("albedo", self._albedo, 0.0, 1.0),
-                                     ("emission", self._emission, 0.0, np.inf)):
+        for key, arr, lo_v, hi_v in (("tau", self._tau, 0.0, MAX_VALUE), ("albedo", self._albedo, 0.0, 1.0),
+                                     ("emission", self._emission, 0.0, MAX_VALUE)):
             bad = ~np.isfinite(arr) | (arr < lo_v) | (arr > hi_v)
             if bad.any():
                 k, c = np.argwhere(bad)[0]
-                rule = "[0, 1]" if key == "albedo" else "finite and >= 0"
+                rule = "[0, 1]" if key == "albedo" else "finite and >= 0 (at most MAX_VALUE = %g)" % MAX_VALUE
                 raise InputError("%s: %r must be %s" % (_where(src, "points[%d].%s[%d]" % (k, key, c)),
                                                         float(arr[k, c]), rule))
 
@@ -187,7 +191,7 @@ class TransferFunction:
 
     def eval_numpy(self, f):
         """(tau, albedo, emission), each float64 [..., 3], at field values f (numpy)."""
-        f = np.asarray(f, dtype=np.float64)
+        f = _floats(f, self._source, "f")
         out = []
         for arr in self.values().values():
             out.append(np.stack([np.interp(f, self.x, arr[:, c]) for c in range(3)], axis=-1))
@@ -250,66 +254,14 @@ class TransferFunction:
         return TransferFunction(x, v["tau"], v["albedo"], v["emission"], (nlo, nhi), self.name,
                                 self.unit, self.opacity_distance, self._source)
 
-    # ------------------------------------------------------------------ JSON
+    # ------------------------------------------------------------------ JSON (optical_models.io.transfer_json)
     @classmethod
-    def from_dict(cls, d, source=""):
+    def from_dict(cls, d, source="", max_points=None):
         """Build from the JSON structure described in the module docstring."""
-        if not isinstance(d, dict):
-            raise InputError("%s: top level must be a JSON object" % (source or "transfer function"))
-        for key in ("field_range", "points"):
-            if key not in d:
-                raise InputError("%s: missing key" % _where(source, key))
-        unit = d.get("unit", "extinction")
-        if unit not in ("extinction", "opacity"):
-            raise InputError("%s: %r must be 'extinction' or 'opacity'" % (_where(source, "unit"), unit))
-        fr = d["field_range"]
-        if not (isinstance(fr, (list, tuple)) and len(fr) == 2 and
-                all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in fr)):
-            raise InputError("%s: %r must be [lo, hi]" % (_where(source, "field_range"), fr))
-        distance = None
-        if unit == "opacity":
-            if "opacity_distance" not in d:
-                raise InputError("%s: missing key (required when unit is 'opacity')"
-                                 % _where(source, "opacity_distance"))
-            distance = d["opacity_distance"]
-            if isinstance(distance, bool) or not isinstance(distance, (int, float)) or \
-                    not (distance > 0 and math.isfinite(distance)):
-                raise InputError("%s: %r must be a positive finite length" % (_where(source, "opacity_distance"),
-                                                                             distance))
-            distance = float(distance)
-        pts = d["points"]
-        if not isinstance(pts, list) or not pts:
-            raise InputError("%s: must be a non-empty list of control points" % _where(source, "points"))
-        opacity_key = "alpha" if unit == "opacity" else "tau"
-        x, tau, alb, emi = [], [], [], []
-        for k, pt in enumerate(pts):
-            f = "points[%d]" % k
-            if not isinstance(pt, dict):
-                raise InputError("%s: %r must be an object" % (_where(source, f), pt))
-            for key in ("x", opacity_key):
-                if key not in pt:
-                    raise InputError("%s: missing key (unit is %r)" % (_where(source, f + "." + key), unit))
-            unknown = set(pt) - {"x", opacity_key, "albedo", "emission"}
-            if unknown:
-                raise InputError("%s: unknown key(s) %s (unit is %r)" % (_where(source, f), sorted(unknown), unit))
-            xv = pt["x"]
-            if isinstance(xv, bool) or not isinstance(xv, (int, float)):
-                raise InputError("%s: %r is not a number" % (_where(source, f + ".x"), xv))
-            x.append(float(xv))
-            v = _rgb(pt[opacity_key], source, f + "." + opacity_key)
-            if unit == "opacity":
-                if np.any((v < 0) | (v >= 1)):
-                    bad = v[(v < 0) | (v >= 1)][0]
-                    raise InputError("%s: %r is outside [0, 1) (alpha = 1 would be infinite extinction)"
-                                     % (_where(source, f + ".alpha"), float(bad)))
-                v = opacity_to_extinction(v, distance)
-            tau.append(v)
-            alb.append(_rgb(pt.get("albedo", 0.0), source, f + ".albedo"))
-            emi.append(_rgb(pt.get("emission", 0.0), source, f + ".emission"))
-        name = d.get("name", pathlib.Path(source).stem if source else "transfer_function")
-        if not isinstance(name, str):
-            raise InputError("%s: %r must be a string" % (_where(source, "name"), name))
-        return cls(x, np.array(tau), np.array(alb), np.array(emi), (fr[0], fr[1]), name, unit, distance, source)
+        f = transfer_json.parse_dict(d, source, max_points)
+        tau = opacity_to_extinction(f["values"], f["opacity_distance"]) if f["unit"] == "opacity" else f["values"]
+        return cls(f["x"], tau, f["albedo"], f["emission"], f["field_range"], f["name"], f["unit"],
+                   f["opacity_distance"], source, max_points)
 
     def to_dict(self):
         v = self.values()
@@ -328,41 +280,25 @@ class TransferFunction:
 
     def dumps(self):
         """The JSON text (what ``to_json`` writes; accepted by the dvr medium's transfer_function)."""
-        d = self.to_dict()
-        head = ",\n".join(" %s: %s" % (json.dumps(k), json.dumps(v)) for k, v in d.items() if k != "points")
-        pts = ",\n".join("  " + json.dumps(p) for p in d["points"])
-        return "{\n%s,\n \"points\": [\n%s]}" % (head, pts)
+        return transfer_json.dumps(self.to_dict())
 
     @classmethod
-    def loads(cls, text, source="<json text>"):
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise InputError("%s: not valid JSON: %s" % (source, e)) from None
-        return cls.from_dict(d, source)
+    def loads(cls, text, source="<json text>", max_points=None):
+        return cls.from_dict(transfer_json.loads(text, source), source, max_points)
 
     @classmethod
-    def from_json(cls, path):
-        path = pathlib.Path(path)
-        try:
-            text = path.read_text()
-        except OSError as e:
-            raise InputError("%s: cannot read transfer function: %s" % (path, e.strerror)) from None
-        return cls.loads(text, path.name)
+    def from_json(cls, path, max_points=None):
+        path = pathlib.Path(os.fsdecode(path))
+        return cls.loads(transfer_json.read_text(path, max_points), path.name, max_points)
 
     def to_json(self, path):
-        """Write atomically (``optical_models.io.files``)."""
-        from optical_models.io.files import atomic_write_text
-        atomic_write_text(path, self.dumps())
+        """Write atomically and verified (``optical_models.io.transfer_json.write``)."""
+        transfer_json.write(path, self.to_dict())
 
     @classmethod
     def preset(cls, name, field_range=None):
         """A shipped preset (optical_models/presets/NAME.json), optionally rescaled onto field_range."""
-        path = PRESET_DIR / (str(name) + ".json")
-        if not path.is_file():
-            raise InputError("transfer function preset %r not found; available: %s"
-                             % (name, ", ".join(list_presets())))
-        tf = cls.from_json(path)
+        tf = cls.from_json(transfer_json.preset_path(PRESET_DIR, name, list_presets()))
         return tf.rescaled(field_range) if field_range is not None else tf
 
     @classmethod
