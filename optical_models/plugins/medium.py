@@ -32,7 +32,7 @@ import mitsuba as mi
 import numpy as np
 
 from optical_models.errors import InputError
-from optical_models.physics.transfer import CHANNELS, TransferFunction, check_grey, to_spectrum
+from optical_models.physics.transfer import MAX_VALUE, TransferFunction, check_grey, to_spectrum
 
 QUANTITIES = ("sigma_t", "albedo", "emission")
 DEFAULTS = {"sigma_t": 1.0, "albedo": 0.75, "emission": 0.0}
@@ -49,14 +49,28 @@ def _first_bad(arr, bad, name, rule, where):
     raise InputError("%s: parameter '%s' %s is %r; must be %s" % (where, name, loc, float(arr[idx]), rule))
 
 
-def validate_values(name, arr, where="dvr medium"):
-    """sigma_t and emission finite and >= 0, albedo in [0, 1]; arr is [z, y, x, c] or [c]."""
+def validate_values(name, arr, where="dvr medium", scale=1.0):
+    """albedo in [0, 1]; sigma_t, emission and scale finite and >= 0, and at most MAX_VALUE (sigma_t
+    times ``scale``); arr is [z, y, x, c] or [c]."""
     arr = np.asarray(arr, dtype=np.float64)
     bad = ~np.isfinite(arr) | (arr < 0)
     if name == "albedo":
         bad |= arr > 1
+        rule = "in [0, 1]"
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):
+            bad |= arr * scale > MAX_VALUE
+        rule = "finite and >= 0 (at most MAX_VALUE = %g%s)" % (MAX_VALUE, " / scale %g" % scale if scale != 1 else "")
     if bad.any():
-        _first_bad(arr, bad, name, "in [0, 1]" if name == "albedo" else "finite and >= 0", where)
+        _first_bad(arr, bad, name, rule, where)
+
+
+def _number(props, key, default, where):
+    """A float property; a string or other type is refused naming the parameter."""
+    value = props.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError("%s: parameter '%s' is %r; must be a float" % (where, key, value))
+    return float(value)
 
 
 def _box(b):
@@ -72,7 +86,44 @@ def _grid_data(vol, name, where):
 
 
 class DVRMedium(mi.Medium):
-    """Direct-volume-rendering medium (see the module docstring)."""
+    r"""Direct-volume-rendering medium (``dvr``)
+
+    .. pluginparameters::
+
+     * - sigma_t
+       - |float|, |spectrum| or |volume|
+       - Extinction tau per unit length, finite, >= 0 and at most MAX_VALUE (Default: 1.0; grid form)
+     * - albedo
+       - |float|, |spectrum| or |volume|
+       - Single-scattering albedo a in [0, 1], sigma_s = a * tau (Default: 0.75; grid form)
+     * - emission
+       - |float|, |spectrum| or |volume|
+       - Emission colour C, source g = C * tau, finite and >= 0 (Default: 0.0; grid form)
+     * - field
+       - |volume|
+       - One-channel scalar field classified by the transfer function (field form, with transfer_function)
+     * - transfer_function
+       - |string|
+       - Path to a JSON file, the JSON text or a preset name (field form, with field)
+     * - scale
+       - |float|
+       - Multiplies tau; finite, >= 0, and scale * max tau at most MAX_VALUE (Default: 1.0)
+     * - accel
+       - |bool|
+       - Hardware-accelerated texture lookups (Default: true)
+     * - has_spectral_extinction
+       - |bool|
+       - Whether tau varies across channels (Default: true)
+     * - (nested phase)
+       - |phase|
+       - Phase function (Default: isotropic); microflake phase functions are refused
+
+    The two forms and what the integrators read from the medium are in the
+    module docstring. **Where it fails:** a rotated or mirrored gridvolume
+    ``to_world`` (refused: lookups would disagree), grids of different
+    resolution or box (refused), values past float32 (refused by MAX_VALUE).
+    Unknown parameters are refused by Mitsuba's unreferenced-property check.
+    """
 
     def __init__(self, props):
         mi.Medium.__init__(self, props)
@@ -82,7 +133,11 @@ class DVRMedium(mi.Medium):
         self._accel = props.get("accel", True)
         if self.phase_function().flags() & mi.PhaseFunctionFlags.Microflake:
             raise InputError("%s: microflake phase functions are not supported" % self._where)
-        self._scale = mi.Float(props.get("scale", 1.0))
+        scale = _number(props, "scale", 1.0, self._where)
+        if not (0 <= scale <= MAX_VALUE):
+            raise InputError("%s: parameter 'scale' is %r; must be finite and >= 0 (at most MAX_VALUE = %g)"
+                             % (self._where, scale, MAX_VALUE))
+        self._scale = mi.Float(scale)
         self._grids, self._consts, self._field, self.transfer_function = {}, {}, None, None
         if "field" in props or "transfer_function" in props:
             self._init_field(props)
@@ -91,10 +146,14 @@ class DVRMedium(mi.Medium):
                 v = props.get(key, DEFAULTS[key])
                 if isinstance(v, mi.Volume):
                     self._grids[key] = v
+                elif isinstance(v, (str, bool)) or not isinstance(v, (int, float, mi.ScalarColor3d,
+                                                                      mi.ScalarColor3f, mi.Object)):
+                    raise InputError("%s: parameter '%s' is %r; must be a float, an rgb value or a volume"
+                                     % (self._where, key, v))
                 else:
                     c = np.broadcast_to(np.asarray([float(x) for x in v] if hasattr(v, "__len__") else v,
                                                     dtype=np.float64), (3,))
-                    validate_values(key, c, self._where)
+                    validate_values(key, c, self._where, scale if key == "sigma_t" else 1.0)
                     if mi.is_spectral:
                         check_grey({key: c}, self._where)
                     self._consts[key] = mi.Color3f(*(float(x) for x in c))
@@ -142,15 +201,20 @@ class DVRMedium(mi.Medium):
                                     _box(vol.bbox())))
 
     def _validate_grids(self):
+        scale = float(self._scale[0])
         for key, vol in self._grids.items():
             data = _grid_data(vol, key, self._where).numpy()
-            validate_values(key, data, self._where)
+            validate_values(key, data, self._where, scale if key == "sigma_t" else 1.0)
             if mi.is_spectral and data.shape[3] == 3:
                 check_grey({key: data}, self._where)
         if self._field is not None:
             data = _grid_data(self._field, "field", self._where).numpy()
             if not np.all(np.isfinite(data)):
                 _first_bad(data, ~np.isfinite(data), "field", "finite", self._where)
+            tmax = float(np.max(self.transfer_function.values()["tau"]))
+            if scale * tmax > MAX_VALUE:
+                raise InputError("%s: parameter 'scale' %g times the transfer function's largest tau %g is over "
+                                 "MAX_VALUE = %g" % (self._where, scale, tmax, MAX_VALUE))
 
     # ------------------------------------------------------------------ internal state
     def _build(self):

@@ -80,7 +80,17 @@ def blinn_eval(cos_theta, sin_theta):
 
 
 class BlinnPhase(mi.PhaseFunction):
-    """Blinn's Lambertian-sphere phase function (no parameters)."""
+    r"""Blinn's Lambertian-sphere phase function (``blinn``)
+
+    .. pluginparameters::
+
+     (none: p is fixed by the sphere model; Mitsuba refuses any property given)
+
+    p(Θ) = 2/(3π²)(sin Θ − Θ cos Θ) (paper §5), sampled exactly by inverting its
+    marginal CDF (module docstring), so the sample weight is 1. **Where it
+    fails:** it models large Lambertian spheres only (no wavelength-scale
+    particles); float32 Newton iterations leave |F(Θ(u)) − u| < 4e-7.
+    """
 
     def __init__(self, props):
         mi.PhaseFunction.__init__(self, props)
