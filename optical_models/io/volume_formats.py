@@ -123,7 +123,8 @@ def frombytes(name, blob, dtype, shape, what):
     return np.frombuffer(blob, dtype).reshape(shape)
 
 
-def read_vol(name, path, max_voxels):
+def read_vol_header(name, path, max_voxels=MAX_VOXELS):
+    """(X, Y, Z, C, bbox) of a Mitsuba .vol file, checked against its size; reads 48 bytes."""
     size = file_size(name, path, "path", max_voxels)
     with open(path, "rb") as f:
         blob = f.read(VOL_HEADER.size)
@@ -143,6 +144,11 @@ def read_vol(name, path, max_voxels):
     if size != VOL_HEADER.size + need:
         raise error(name, "sizes", "%d %d %d %d" % (nx, ny, nz, nc), "need %d bytes of float32 but the "
                      "data has %d bytes" % (need, size - VOL_HEADER.size))
+    return nx, ny, nz, nc, box
+
+
+def read_vol(name, path, max_voxels):
+    nx, ny, nz, nc, box = read_vol_header(name, path, max_voxels)
     blob = read_bytes(name, path, max_voxels)
     data = frombytes(name, blob[VOL_HEADER.size:], np.dtype("<f4"), (nz, ny, nx, nc),
                       (nx, ny, nz, nc))
