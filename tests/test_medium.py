@@ -1,5 +1,6 @@
 """The `dvr` medium against Mitsuba's `heterogeneous` (same grids, same seed: identical renders),
 trilinear lookups against numpy, majorant grids, traversal, gradients, bad input."""
+import re
 import time
 
 import drjit as dr
@@ -321,3 +322,21 @@ def test_eval_optical_timing_128():
             times.append(time.perf_counter() - t0)
         print("eval_optical %s: %.3f s warm (first %.3f s)" % (name, min(times[1:]), times[0]))
         assert min(times[1:]) < 0.5
+
+
+# ---- issue 16: values that rendered NaN, Inf or negative images are refused at construction
+
+def test_scale_and_value_types_refused():
+    for scale in (float("nan"), 1e38, -2.0, float("inf")):
+        with pytest.raises(InputError, match=r"parameter 'scale' is %s; must be finite and >= 0" % re.escape(repr(scale))):
+            make(sigma_t=1.0, scale=scale)
+    with pytest.raises(InputError, match="parameter 'scale' is 'abc'; must be a float"):
+        make(sigma_t=1.0, scale="abc")
+    with pytest.raises(InputError, match="parameter 'sigma_t' is 'abc'; must be a float, an rgb value or a volume"):
+        make(sigma_t="abc")
+    with pytest.raises(InputError, match=r"'sigma_t' voxel \[z, y, x, c\] = \[0, 0, 0, 0\] is 2.0; must be finite "
+                                         r"and >= 0 \(at most MAX_VALUE = 1e\+15 / scale 1e\+15\)"):
+        make(sigma_t=grid(np.full((2, 2, 2, 1), 2.0)), scale=1e15)
+    with pytest.raises(InputError, match="'scale' 1e\\+15 times the transfer function's largest tau"):
+        make(field=grid(np.ones((2, 2, 2, 1))), transfer_function=TF([0, 1], 10.0).dumps(), scale=1e15)
+    assert make(sigma_t=1.0, scale=0.0) is not None   # scale 0: a transparent medium is valid

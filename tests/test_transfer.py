@@ -302,3 +302,54 @@ def test_for_volume_picks_the_dataset_preset_or_builds_one():
         TF.for_volume(NS(data=np.full((4, 4, 4), 3.0), spacing=(1, 1, 1), path="flat.raw", data_range=None))
     with pytest.raises(InputError, match="rgb.npy: field 'data': shape \\(4, 4, 4, 3\\)"):
         TF.for_volume(NS(data=np.ones((4, 4, 4, 3)), spacing=(1, 1, 1), path="rgb.npy", data_range=None))
+
+
+# ---- issue 16: hostile transfer-function files and API arguments, one line each
+
+def test_hostile_json_files(tmp_path):
+    cases = {
+        "digits.json": ('{"field_range": [0, 1], "points": [{"x": 0, "tau": %s}]}' % ("9" * 400),
+                        r"digits.json: field 'points\[0\].tau': 9999.*overflows a float"),
+        "deep.json": ("[" * 100000 + "]" * 100000, "deep.json: not valid JSON: nested too deeply"),
+        "bool.json": (json.dumps({"field_range": [0, 1], "points": [{"x": 0, "tau": True}]}),
+                      r"bool.json: field 'points\[0\].tau': True is not a number"),
+        "overflow.json": (json.dumps({"field_range": [0, 1], "points": [{"x": 0, "tau": 3e38, "emission": 3e38}]}),
+                          r"overflow.json: field 'points\[0\].tau\[0\]': 3e\+38 must be finite and >= 0 \(at most"),
+        "many.json": (json.dumps({"field_range": [0, 1e6], "points": [{"x": i, "tau": 1} for i in range(5000)]}),
+                      "many.json: field 'points': 5000 control points, over the budget of 4096 "
+                      r"\(raise it with --max-tf-points"),
+    }
+    for name, (text, match) in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(InputError, match=match):
+            TF.from_json(tmp_path / name)
+    (tmp_path / "binary.json").write_bytes(b"\xff\xfe\x00\x01")
+    with pytest.raises(InputError, match="binary.json: not UTF-8 text"):
+        TF.from_json(tmp_path / "binary.json")
+    big = json.dumps({"field_range": [0, 1e7], "points": [{"x": i, "tau": 1} for i in range(100000)]})
+    (tmp_path / "big.json").write_text(big)
+    with pytest.raises(InputError, match=r"big.json: cannot read transfer function: \d+ bytes, over the file budget"):
+        TF.from_json(tmp_path / "big.json")
+    assert len(TF.from_json(tmp_path / "many.json", max_points=5000).x) == 5000
+    (tmp_path / "dir.json").mkdir()
+    with pytest.raises(InputError, match="dir.json: cannot read transfer function: not a regular file"):
+        TF.from_json(tmp_path / "dir.json")
+    os.mkfifo(tmp_path / "fifo.json")
+    with pytest.raises(InputError, match="fifo.json: cannot read transfer function: not a regular file"):
+        TF.from_json(tmp_path / "fifo.json")
+
+
+def test_api_arguments_are_input_errors():
+    for call, match in ((lambda: TF(["a", "b"], 1.0), r"field 'x': \['a', 'b'\] is not a number"),
+                        (lambda: TF([0, 1], "abc"), "field 'tau': 'abc' is not a number"),
+                        (lambda: TF.from_opacity([0, 1], 0.5, "x"), "field 'opacity_distance': 'x' is not a number"),
+                        (lambda: TF([0, 1], 1.0).eval_numpy("abc"), "field 'f': 'abc' is not a number"),
+                        (lambda: TF([[0, 1], [2, 3]], 1.0), r"field 'x': shape \(2, 2\); need a non-empty 1-D"),
+                        (lambda: TF(None, 1.0), "field 'x': None is not a number"),
+                        (lambda: TF([0, 1], 1.0, field_range=(0, 1, 2)), "field 'field_range'"),
+                        (lambda: TF(np.arange(5000.0), 1.0), "5000 control points, over the budget of 4096"),
+                        (lambda: TF.preset("../presets/bucky"), "preset '../presets/bucky' is not a preset name"),
+                        (lambda: TF.preset("/etc/passwd"), "is not a preset name")):
+        with pytest.raises(InputError, match=match):
+            call()
+    assert len(TF(np.arange(5000.0), 1.0, max_points=5000).x) == 5000

@@ -364,3 +364,83 @@ def test_failed_save_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(om.InputError):
         om.save_volume(tmp_path / "v.vol", om.Volume(np.zeros((3, 3, 3), np.float32)))
     assert os.listdir(tmp_path) == ["v.vol"] and (tmp_path / "v.vol").read_bytes() == before
+
+
+# ---- issue 16: hostile files are refused in one line, before anything is read or allocated
+
+def _nhdr(path, **fields):
+    head = {"type": "uint8", "dimension": 3, "sizes": "2 2 2", "encoding": "raw"}
+    head.update({k.replace("_", " "): v for k, v in fields.items()})
+    path.write_text("NRRD0004\n" + "".join("%s: %s\n" % kv for kv in head.items()) + "\n")
+    return path
+
+
+def _npy_claiming(path, shape):
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False, "shape": shape})
+        f.write(b"\0" * 64)
+    return path
+
+
+def test_hostile_files_refused_without_reading(tmp_path):
+    import time
+    (tmp_path / "d.raw").write_bytes(b"\0" * 8)
+    cases = [
+        (_nhdr(tmp_path / "zero.nhdr", data_file="/dev/zero"), "zero.nhdr", "data file", "a device"),
+        (_nhdr(tmp_path / "skip.nhdr", data_file="d.raw", line_skip=100000000), "skip.nhdr", "line skip",
+         "100000000"),
+        (_nhdr(tmp_path / "bskip.nhdr", data_file="d.raw", byte_skip=-5), "bskip.nhdr", "byte skip", "-5"),
+        (_nhdr(tmp_path / "huge.nhdr", sizes="2000 2000 2000", data_file="d.raw"), "huge.nhdr", "sizes",
+         "--max-voxels"),
+        (_npy_claiming(tmp_path / "huge.npy", (2000, 2000, 2000)), "huge.npy", "shape", "--max-voxels"),
+        (_npy_claiming(tmp_path / "short.npy", (4, 4, 4)), "short.npy", "shape", "64 bytes"),
+    ]
+    os.symlink("/dev/zero", tmp_path / "z_4x4x4_uint8.raw")
+    cases.append((tmp_path / "z_4x4x4_uint8.raw", "z_4x4x4_uint8.raw", "path", "a device"))
+    os.mkfifo(tmp_path / "f_4x4x4_uint8.raw")
+    cases.append((tmp_path / "f_4x4x4_uint8.raw", "f_4x4x4_uint8.raw", "path", "a FIFO"))
+    (tmp_path / "dir.nhdr").mkdir()
+    cases.append((tmp_path / "dir.nhdr", "dir.nhdr", "path", "a directory"))
+    os.symlink("loop.nhdr", tmp_path / "loop.nhdr")
+    cases.append((tmp_path / "loop.nhdr", "loop.nhdr", "path", "symbolic links"))
+    for path, name, field, fragment in cases:
+        t0 = time.perf_counter()
+        expect_error(lambda: om.load_volume(path), name, field, fragment)
+        assert time.perf_counter() - t0 < 2.0, path   # no read of /dev/zero, no 1e8-step loop
+
+
+def test_budget_is_raisable_and_named(tmp_path):
+    np.save(tmp_path / "v.npy", np.ones((4, 4, 4), np.float32))
+    expect_error(lambda: om.load_volume(tmp_path / "v.npy", max_voxels=63), "v.npy", "shape", "64 values",
+                 "budget of 63", "--max-voxels")
+    assert om.load_volume(tmp_path / "v.npy", max_voxels=64).sizes == (4, 4, 4)
+    np.zeros(64, np.uint8).tofile(tmp_path / "r_4x4x4_uint8.raw")
+    expect_error(lambda: om.load_volume(tmp_path / "r_4x4x4_uint8.raw", max_voxels=10), "r_4x4x4_uint8.raw",
+                 "sizes", "budget of 10")
+    with gzip.open(tmp_path / "bomb_64x64x64_uint8.raw.gz", "wb") as f:   # 1 MB of zeros, a 4x4x4 claim
+        f.write(b"\0" * (1 << 20))
+    expect_error(lambda: om.load_volume(tmp_path / "bomb_64x64x64_uint8.raw.gz", sizes=(4, 4, 4)),
+                 "bomb_64x64x64_uint8.raw.gz", "sizes", "need 64 bytes", "inflate to more")
+    expect_error(lambda: om.load_volume(tmp_path / "v.npy", max_voxels=0), "v.npy", "max_voxels")
+
+
+def test_api_arguments_refused_as_input_errors(tmp_path):
+    np.zeros(64, np.uint8).tofile(tmp_path / "r.raw")
+    vol = om.load_volume(os.fsencode(tmp_path / "r.raw"), sizes=(4, 4, 4), dtype="uint8")   # bytes path
+    assert vol.sizes == (4, 4, 4)
+    expect_error(lambda: om.load_volume(tmp_path / "r.raw", sizes=(4.5, 4, 4), dtype="uint8"), "r.raw", "sizes",
+                 "4.5")
+    expect_error(lambda: om.load_volume(tmp_path / "r.raw", sizes="444", dtype="uint8"), "r.raw", "sizes")
+    expect_error(lambda: om.load_volume(None), "load_volume", "path", "None")
+    (tmp_path / "sub").mkdir()
+    expect_error(lambda: om.load_volume(str(tmp_path / "sub") + "/"), "sub", "extension")
+
+
+def test_save_is_verified_and_gets_the_umask(tmp_path):
+    old = os.umask(0o027)
+    try:
+        om.save_volume(tmp_path / "v.vol", om.Volume(np.ones((2, 3, 4), np.float32)))
+    finally:
+        os.umask(old)
+    assert (tmp_path / "v.vol").stat().st_mode & 0o777 == 0o640
+    assert om.load_volume(tmp_path / "v.vol").sizes == (4, 3, 2)

@@ -333,6 +333,9 @@ def read_raw(name, path, sizes, dtype, endian, compressed, max_voxels):
     blob = read_bytes(name, path, max_voxels)
     if compressed:
         blob = gunzip(name, "data", blob, need)
+        if len(blob) > need:
+            raise error(name, "sizes", " ".join(map(str, sizes)), "need %d bytes of %s but the data inflate to "
+                        "more" % (need, dtype_name))
     order = "<" if endian == "little" else ">"
     data = frombytes(name, blob, np.dtype(dtype_name).newbyteorder(order), sizes[::-1], sizes)
     return data, (1.0, 1.0, 1.0), None, dtype_name
