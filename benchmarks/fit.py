@@ -46,9 +46,9 @@ def smoke_volume(om):
 
 
 def views(om, vol, spp):
-    from optical_models.fitting import fit as F
-    return (F.orbit_sensors(vol, F.orbit_views(VIEWS), SIZE, SIZE, spp),
-            F.orbit_sensors(vol, F.held_out_view(VIEWS), SIZE, SIZE, spp)[0])
+    from optical_models.fitting import views as V
+    return (V.orbit_sensors(vol, V.orbit_views(VIEWS), SIZE, SIZE, spp),
+            V.orbit_sensors(vol, V.held_out_view(VIEWS), SIZE, SIZE, spp)[0])
 
 
 def rel_err(x, ref):
@@ -57,6 +57,7 @@ def rel_err(x, ref):
 
 def tf_recovery(om, mi):
     from optical_models.fitting import fit as F
+    from optical_models.fitting import views as V
     vol = om.load_volume(DATA / "neghip_64x64x64_uint8.nhdr")
     true = om.TransferFunction.preset("neghip")
     tau = np.maximum(true.values()["tau"], 0.01)
@@ -66,8 +67,8 @@ def tf_recovery(om, mi):
     scene_of = lambda tf: mi.load_dict(om.scene_for_volume(vol, transfer_function=tf, width=SIZE,
                                                            height=SIZE, model="dvr_emission_absorption", spp=4))
     sensors, held = views(om, vol, 4)
-    targets = F.render_views(scene_of(true), sensors[:4])
-    held_target = F.render_views(scene_of(true), [held])[0]
+    targets = V.render_views(scene_of(true), sensors[:4])
+    held_target = V.render_views(scene_of(true), [held])[0]
     t = time.perf_counter()
     r = F.fit(scene_of(start), list(targets), sensors[:4], params={"tf.tau": None, "tf.emission": None},
               optimiser="lm", max_steps=TF_STEPS, held_out=(held, held_target), progress=False)
@@ -185,21 +186,22 @@ def tutorial_baseline(om, mi, dr, vol, targets, budget, spp):
 
 
 def score_with_volpath(om, mi, vol, grid, held_target):
-    from optical_models.fitting import fit as F
-    from optical_models.app.compare import psnr
+    from optical_models.fitting import views as V
+    from optical_models.io.metrics import psnr
     _, held = views(om, vol, 256)
     scene = smoke_scene(om, mi, vol, "volpath", sigma_t=grid)
-    return psnr(F.render_views(scene, [held], spp=256)[0], held_target)
+    return psnr(V.render_views(scene, [held], spp=256)[0], held_target)
 
 
 def albedo_grid(om, mi, vol, budget):
     from optical_models.fitting import fit as F
+    from optical_models.fitting import views as V
     zz, yy, xx = np.meshgrid(*(np.linspace(0, 1, n) for n in vol.data.shape), indexing="ij")
     true = (0.35 + 0.6 * yy).astype(np.float32)            # albedo rising with height
     sensors, held = views(om, vol, 16)
     ref = smoke_scene(om, mi, vol, "dvr_multiple_mc", albedo=true)
-    targets = F.render_views(ref, sensors, spp=256)
-    held_target = F.render_views(ref, [held], spp=256)[0]
+    targets = V.render_views(ref, sensors, spp=256)
+    held_target = V.render_views(ref, [held], spp=256)[0]
     scene = smoke_scene(om, mi, vol, "dvr_multiple_mc", albedo=np.full_like(true, 0.5))
     t = time.perf_counter()
     # coarse levels are rendered upsampled: the dvr medium needs all its grids at one resolution
@@ -221,7 +223,7 @@ def main():
     import drjit as dr
     import mitsuba as mi
     import optical_models as om
-    from optical_models.fitting import fit as F
+    from optical_models.fitting import views as V
     om.use()
     t_all = time.perf_counter()
     rows = [tf_recovery(om, mi)]
@@ -234,8 +236,8 @@ def main():
             ref = smoke_scene(om, mi, vol, "volpath")
         else:
             ref = smoke_scene(om, mi, vol, model, emission=0.5)
-        targets = F.render_views(ref, sensors, spp=256 if model == "dvr_multiple_mc" else spp)
-        held_target = F.render_views(ref, [held], spp=256 if model == "dvr_multiple_mc" else spp)[0]
+        targets = V.render_views(ref, sensors, spp=256 if model == "dvr_multiple_mc" else spp)
+        held_target = V.render_views(ref, [held], spp=256 if model == "dvr_multiple_mc" else spp)[0]
         row = smoke_extinction(om, mi, vol, model, optimiser, spp, targets, held_target, BUDGET_S[model])
         grid = row.pop("_grid")
         if model == "dvr_multiple_mc":

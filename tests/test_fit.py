@@ -18,7 +18,9 @@ import pytest
 
 import mitsuba as mi
 import optical_models as om
+from optical_models.app.fit_cli import add_fit_parser
 from optical_models.fitting import fit as F
+from optical_models.fitting import views as V
 from optical_models.fitting.bridge import SceneRenderer
 from optical_models.errors import InputError
 
@@ -56,7 +58,7 @@ def tf_scene():
 
 
 def two_views(vol, spp=1):
-    return F.orbit_sensors(vol, F.orbit_views(2), SIZE, SIZE, spp)
+    return V.orbit_sensors(vol, V.orbit_views(2), SIZE, SIZE, spp)
 
 
 CASES = {
@@ -133,15 +135,15 @@ def test_dense_jacobian_matches_forward_mode():
 
 
 def _targets(scene, sensors):
-    return list(F.render_views(scene, sensors))
+    return list(V.render_views(scene, sensors))
 
 
 def test_small_fit_reduces_the_loss_tenfold():
     scene, vol = grid_scene()
     sensors = two_views(vol)
     targets = _targets(scene, sensors)
-    held = F.orbit_sensors(vol, F.held_out_view(2), SIZE, SIZE, 1)[0]
-    held_target = F.render_views(scene, [held])[0]
+    held = V.orbit_sensors(vol, V.held_out_view(2), SIZE, SIZE, 1)[0]
+    held_target = V.render_views(scene, [held])[0]
     r = F.fit(scene, targets, sensors, params={"sigma_t": 0.05}, max_steps=15, optimiser="lbfgs",
               held_out=(held, held_target), progress=False)
     assert r.final_loss < r.initial_loss / 10
@@ -242,7 +244,7 @@ def test_bad_options():
 # -- the command line -------------------------------------------------------------------------
 def _cli(argv):
     parser = argparse.ArgumentParser()
-    F.add_fit_parser(parser.add_subparsers(dest="command"))
+    add_fit_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["fit"] + argv)
     return args.func(args)
 

@@ -182,7 +182,7 @@ def build_parser():
     c.add_argument("-q", "--quiet", action="store_true")
     c.set_defaults(func=cmd_compare)
 
-    from optical_models.fitting.fit import add_fit_parser
+    from optical_models.app.fit_cli import add_fit_parser
     add_fit_parser(sub)
     from optical_models.app.bench import add_bench_parser
     add_bench_parser(sub)

@@ -1,14 +1,12 @@
-"""Image error metrics and the `optical-models compare` report.
-
-    RMSE     = sqrt(mean((x - ref)^2))                       over all pixels and channels
-    relMSE   = mean((x - ref)^2 / (ref^2 + 1e-2))            (the usual rendering relative MSE)
-    PSNR     = 10 log10(peak^2 / MSE), peak = max(ref)       in dB
+"""The `optical-models compare` report (metrics from ``optical_models.io.metrics``).
 
 ``ladder`` renders each rung of Max's ladder on one scene and attributes the
 final image to emission, unshadowed single scattering, shadowing and
 multiple scattering (differences of consecutive rungs).
 """
 import numpy as np
+
+from optical_models.io.metrics import metrics, psnr, rel_mse, rmse  # noqa: F401 (compare's API)
 
 LADDER = (
     ("background (absorption)", "dvr_absorption", {}),
@@ -17,25 +15,6 @@ LADDER = (
     ("+ shadows", "dvr_single_scatter", {"shadows": True}),
     ("+ multiple scattering", "dvr_multiple_mc", {"max_depth": -1}),
 )
-
-
-def rmse(x, ref):
-    return float(np.sqrt(np.mean((np.asarray(x, np.float64) - ref) ** 2)))
-
-
-def rel_mse(x, ref):
-    ref = np.asarray(ref, np.float64)
-    return float(np.mean((np.asarray(x, np.float64) - ref) ** 2 / (ref ** 2 + 1e-2)))
-
-
-def psnr(x, ref):
-    mse = np.mean((np.asarray(x, np.float64) - ref) ** 2)
-    peak = float(np.max(ref)) or 1.0
-    return float("inf") if mse == 0 else float(10 * np.log10(peak ** 2 / mse))
-
-
-def metrics(x, ref):
-    return {"rmse": rmse(x, ref), "rel_mse": rel_mse(x, ref), "psnr_db": psnr(x, ref)}
 
 
 def report_png(path, panels, error_image, title):

@@ -8,16 +8,10 @@ supplies I0 (Max's "background intensity" seen through the volume).
 """
 import numpy as np
 
-DEFAULT_FOV = 30.0
+from optical_models.fitting.views import DEFAULT_FOV, orbit_origin
+
 DEFAULT_VIEW = np.array([0.9, 0.55, 1.6])
 DEFAULT_LIGHT_DIRECTION = np.array([-0.4, -1.0, -0.6])   # propagation direction
-
-
-def orbit_origin(center, radius, view=DEFAULT_VIEW, fov=DEFAULT_FOV):
-    """Camera position on ``view`` framing a sphere of ``radius`` around ``center``."""
-    view = np.asarray(view, float) / np.linalg.norm(view)
-    dist = 0.85 * radius / np.sin(np.radians(fov) / 2)   # box corners rarely hold data
-    return np.asarray(center, float) + dist * view
 
 
 def scene_for_volume(vol, transfer_function=None, model="dvr_emission_absorption",
