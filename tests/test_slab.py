@@ -1,14 +1,17 @@
 """Plane-parallel slab benchmarks with dvr_multiple_mc (harness: optical_models.physics.slab).
 
-Fast tests check at the precision their sample counts afford: |m - ref| < 3·se, se
-measured (quoted per test; false-failure rate ~0.3% each); the slow ones demand what the
-issue asks, 3·se AND 0.5%, with se ~0.1-0.15% so that both bounds are ~3.5 se wide.
+Default tests check the published values at sample counts whose 3-sigma band is narrower than 1%
+of the value, so a 1% bias fails them: |m - ref| < 3·se AND 3·se < 1% (se measured: the pixel
+spread of a laterally uniform slab, or the spread of independent batches; the se each count gives
+is quoted per test, measured with seeds 5-31). Seeds are fixed, so a run always passes or always
+fails; over seeds the false-failure rate is ~0.3% per check. The slow tests (-m slow) demand what
+the README quotes, 3·se AND 0.5%, with se ~0.1-0.15%.
 """
 import math
 
 import pytest
 
-from optical_models import reference, slab
+from optical_models.physics import reference, slab
 
 MC = {"type": "dvr_multiple_mc", "max_depth": -1}
 ISO = 1 / (4 * math.pi)
@@ -21,6 +24,11 @@ def _report(m, se, ref):
           % (m, se, 100 * se / ref, ref, 100 * (m / ref - 1), (m - ref) / se))
 
 
+def _separates_1_percent(m, se, ref):
+    _report(m, se, ref)
+    return abs(m - ref) < 3 * se and 3 * se < 0.01 * ref
+
+
 def _strict(m, se, ref):
     _report(m, se, ref)
     return abs(m - ref) < 3 * se and abs(m - ref) < 0.005 * ref
@@ -29,47 +37,42 @@ def _strict(m, se, ref):
 @pytest.mark.parametrize("mu", [0.5, 1.0])
 def test_thin_single_scattering_closed_form(mu):
     """Normalisation: max_depth 2 (single scattering with shadows) vs the closed form
-    (se ~2-3% at 64 spp x 1024 pixels)."""
+    (se 0.25-0.3% at 4096 spp x 1024 pixels)."""
     m, se = slab.slab_radiance({"type": "dvr_multiple_mc", "max_depth": 2}, *THIN, None, 0.1, mu,
-                               spp=64, seed=11)
+                               spp=4096, seed=11)
     cf = float(reference.slab_reflected(math.pi / 0.1, 0.2, 1 / 32, 1.0, 0.1, mu, ISO))
-    assert abs(m - cf) < 3 * se, (m, se, cf)
+    assert _separates_1_percent(m, se, cf), (m, se, cf)
 
 
-@pytest.mark.parametrize("mu", [0.5, 1.0])
-def test_disort1_thin_fast(mu):
-    """van de Hulst Table 12, tau0 = 1/32, omega = 0.2, mu0 = 0.1 (se ~1% at 256 spp)."""
+# spp x 1024 pixels: se 0.36%, 0.84%, 1.2% at 256 spp, so 512/2560/5120 spp give 0.25-0.27%
+@pytest.mark.parametrize("mu,spp", [(0.1, 512), (0.5, 2560), (1.0, 5120)])
+def test_disort1_thin(mu, spp):
+    """van de Hulst Table 12, tau0 = 1/32, omega = 0.2, mu0 = 0.1."""
     ref = slab.DISORT1[THIN][mu]
-    m, se = slab.slab_radiance(MC, *THIN, None, 0.1, mu, spp=256, seed=12)
-    assert abs(m - ref) < 3 * se, (m, se, ref)
+    m, se = slab.slab_radiance(MC, *THIN, None, 0.1, mu, spp=spp, seed=12)
+    assert _separates_1_percent(m, se, ref), (m, se, ref)
 
 
-@pytest.mark.parametrize("mu", [0.1, 0.5, 1.0])
-def test_disort1_thick_fast(mu):
-    """tau0 = 32, omega = 1, mu0 = 0.1 (se ~0.4-0.9% at 128 spp x 256 pixels). Catches the
-    float32 spawn-offset skip of the top layer (2-4% low; see optical_models.physics.slab)."""
+# spp x 256 pixels (size 16): se 0.40%, 0.72%, 0.92% at 128 spp, so 256 and 768 spp give 0.28% and
+# 0.29% (~4 s and ~8 s); mu = 1 would need ~1200 spp (~20 s): it is checked by the slow test only
+@pytest.mark.parametrize("mu,spp", [(0.1, 256), (0.5, 768)])
+def test_disort1_thick(mu, spp):
+    """tau0 = 32, omega = 1, mu0 = 0.1. Catches the float32 spawn-offset skip of the top layer
+    (2-4% low; see optical_models.physics.slab)."""
     ref = slab.DISORT1[THICK][mu]
-    m, se = slab.slab_radiance(MC, *THICK, None, 0.1, mu, spp=128, seed=130 + int(10 * mu), size=16)
-    _report(m, se, ref)
-    assert abs(m - ref) < 3 * se, (m, se, ref)
+    m, se = slab.slab_radiance(MC, *THICK, None, 0.1, mu, spp=spp, seed=130 + int(10 * mu), size=16)
+    assert _separates_1_percent(m, se, ref), (m, se, ref)
 
 
-def test_thick_energy_fast():
-    """omega = 1: diffuse R + T = 1 (exp(-320) unscattered); se ~0.6% at 8 x 4096 paths."""
-    R, se_r = slab.slab_flux(MC, *THICK, None, 0.1, "top", spp=4096, batches=8, seed=14)
-    T, se_t = slab.slab_flux(MC, *THICK, None, 0.1, "bottom", spp=4096, batches=8, seed=15)
-    se = math.hypot(se_r, se_t)
-    assert abs(R + T - 1) < 3 * se, (R, se_r, T, se_t)
-
-
-def test_mcml_fast():
-    """MCML slab: diffuse reflectance (se ~1.4%) and total transmittance (se ~0.6%)."""
+def test_mcml():
+    """MCML slab: diffuse reflectance and total transmittance. se 1.24% (R) and 0.6% (T) at
+    8 x 4096 paths; R at 32 x 32768 gave 0.25-0.31% (3 seeds), T at 16 x 16384 0.21-0.22%."""
     g = {"type": "hg", "g": MCML_G}
-    R, se_r = slab.slab_flux(MC, MCML_TAU, MCML_ALB, g, 1.0, "top", spp=4096, batches=8, seed=21)
-    T, se_t = slab.slab_flux(MC, MCML_TAU, MCML_ALB, g, 1.0, "bottom", spp=4096, batches=8, seed=31)
+    R, se_r = slab.slab_flux(MC, MCML_TAU, MCML_ALB, g, 1.0, "top", spp=32768, batches=32, seed=21)
+    T, se_t = slab.slab_flux(MC, MCML_TAU, MCML_ALB, g, 1.0, "bottom", spp=16384, batches=16, seed=31)
     T += slab.direct_transmittance(MCML_TAU, 1.0)
-    assert abs(R - slab.MCML["diffuse_reflectance"]) < 3 * se_r, (R, se_r)
-    assert abs(T - slab.MCML["total_transmittance"]) < 3 * se_t, (T, se_t)
+    assert _separates_1_percent(R, se_r, slab.MCML["diffuse_reflectance"]), (R, se_r)
+    assert _separates_1_percent(T, se_t, slab.MCML["total_transmittance"]), (T, se_t)
 
 
 @pytest.mark.slow

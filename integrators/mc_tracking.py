@@ -1,0 +1,172 @@
+"""Null-collision tracking for dvr_multiple_mc: free flights and transmittance.
+
+Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majorant``):
+
+* ``free_flight``: delta tracking to the next real scattering, with history-aware
+  spectral tracking for RGB extinction (one grey majorant mu >= max_channel tau):
+  at every tentative collision the emission C·tau/mu is scored, then scattering
+  or a null collision is chosen with P_s = mean(beta·sigma_s)/mean(beta·(sigma_s+sigma_n)),
+  P_n = 1 - P_s (absorption is a weight, not an event), so the mean of the RGB
+  throughput beta never grows and no channel can blow up (Mitsuba issue #1846).
+* ``transmittance``: residual ratio tracking of a shadow ray across null-BSDF
+  surfaces (their ``eval_null_transmission``) and media changes; an opaque
+  surface ends it with T = 0.
+
+In the derivative modes both re-evaluate their weights attached and
+back-propagate them with the replayed remaining radiance (path replay,
+prbvolpath's scheme): ``free_flight`` through ``L``, ``transmittance`` through
+``adj`` (the contribution its T multiplies).
+"""
+import drjit as dr
+import mitsuba as mi
+
+from .majorant import MajorantTables, medium_grid, dda_clip, dda_start, dda_majorant, dda_advance
+from .media import MediumLanes, scene_media
+
+
+class Media:
+    """The media of a scene: the lane table and the majorant tables (``majorant_margin`` of slack
+    on every cell keeps null collisions possible where the majorant is tight, which extinction
+    gradients need)."""
+
+    def __init__(self, scene, cells, margin):
+        self.lanes = MediumLanes(scene_media(scene))
+        entries = []
+        for m in self.lanes.media:
+            box = mi.ScalarBoundingBox3f()
+            for shape in scene.shapes():
+                if shape.interior_medium() is not None and shape.interior_medium().ptr == m.ptr:
+                    box.expand(mi.ScalarBoundingBox3f(shape.bbox()))
+            bounded = box.valid()
+            if not bounded:
+                box = mi.ScalarBoundingBox3f(scene.bbox())
+            bbox, res, grid, low = medium_grid(scene, m, cells, box)
+            if bbox is None and bounded:   # homogeneous inside boundary shapes: clip to them
+                bbox = mi.ScalarBoundingBox3f(box.min - 1e-4 * box.extents(), box.max + 1e-4 * box.extents())
+            entries.append((bbox, res, grid * (1 + margin), low))
+        self.tables = MajorantTables(entries)
+
+    def phase(self, med):
+        """Each lane's phase function (``PhaseFunctionPtr``)."""
+        return self.lanes.ptr(med).phase_function()
+
+
+def medium_interaction(p, d, t):
+    """A medium interaction at p for a ray of direction d (what phase functions read)."""
+    mei = dr.zeros(mi.MediumInteraction3f)
+    mei.p, mei.t = mi.Point3f(p), mi.Float(t)
+    mei.wi = -mi.Vector3f(d)
+    mei.sh_frame = mi.Frame3f(mei.wi)
+    return mei
+
+
+@dr.syntax
+def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode):
+    """Delta tracking along o + t·d, t < t_max, in each lane's medium ``med``.
+
+    Returns (t, scattered, absorbed, beta, L): the real-scattering distance where
+    ``scattered``, ``absorbed`` where the path ended in the medium; the emission of
+    every tentative collision is added to L (subtracted in the derivative modes)."""
+    is_primal = mode == dr.ADMode.Primal
+    tab, lanes = M.tables, M.lanes
+    ff, t, t1 = dda_clip(tab, med, o, d, t_max, mi.Bool(active) & (med != 0))
+    cell, t_next = dda_start(tab, med, o, d, t, ff)
+    tau = -dr.log(1 - sampler.next_1d(ff))
+    scattered, absorbed = mi.Bool(False), mi.Bool(False)
+    beta, L = mi.Spectrum(beta), mi.Spectrum(L)
+    while ff:
+        with dr.resume_grad(when=not is_primal):
+            maj = dda_majorant(tab, med, cell, ff)
+            seg_end = dr.minimum(dr.min(t_next), t1)
+            dtau = maj * (seg_end - t)
+            col = ff & (dtau > tau)
+            cross = ff & ~col
+            tau[cross] = tau - dtau
+            t[cross] = seg_end
+            cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
+            ff &= alive
+
+            t[col] = t + tau / maj
+            sigma_t, albedo, emission = lanes.properties(med, o + d * t, col)
+            # emission g = C·tau, scored at every tentative collision
+            contrib = beta * sigma_t * emission / maj
+            L[col] = L + dr.detach(contrib if is_primal else -contrib)
+
+            # scatter or null (absorption is weighted, not sampled)
+            sigma_s = albedo * sigma_t
+            sigma_n = maj - sigma_t
+            b = dr.detach(beta)
+            den = dr.detach(dr.mean(b * (sigma_s + sigma_n)))
+            p_s = dr.detach(dr.mean(b * sigma_s)) / dr.select(den > 0, den, 1.0)
+            u = sampler.next_1d(col)
+            ev_s = col & (den > 0) & (u < p_s)
+            ev_n = col & (den > 0) & ~ev_s & (p_s < 1)
+            ev_a = col & ~ev_s & ~ev_n
+            w = dr.select(ev_s, sigma_s / dr.select(ev_s, maj * p_s, 1.0),
+                          dr.select(ev_n, sigma_n / dr.select(ev_n, maj * (1 - p_s), 1.0), 0.0))
+            beta[col] = beta * dr.detach(w)
+            if dr.hint(not is_primal and (dr.grad_enabled(contrib) or dr.grad_enabled(w)), mode="scalar"):
+                # one backward per collision: the emission and the weight share sigma_t's
+                # graph, and dr.backward clears what it traverses (ADFlag.ClearEdges)
+                Lo = dr.detach(dr.select((ev_s | ev_n) & (w != 0), L / w, 0.0))
+                dr.backward(δL * (dr.select(col, contrib, 0.0) + w * Lo))
+            scattered |= ev_s
+            absorbed |= ev_a
+            ff &= ev_n | ~col
+            tau[ev_n] = -dr.log(1 - sampler.next_1d(ev_n))
+    return t, scattered, absorbed, beta, L
+
+
+@dr.syntax
+def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
+    """Residual ratio tracking of T along o + t·d, t < dist, across null surfaces and media changes.
+
+    Per cell, the minorant c (control) is integrated exactly, exp(-c·l), and tentative
+    collisions at rate mu - c weigh (mu - tau)/(mu - c) (Novák et al. 2014); a homogeneous
+    medium is thus exact. With ``adj`` (the contribution T multiplies) in backward mode,
+    back-propagates δL·adj·dr/r for every factor r (``adj`` already holds δL)."""
+    is_primal = mode == dr.ADMode.Primal
+    tab, lanes = M.tables, M.lanes
+    o, d, med, active = mi.Point3f(o), mi.Vector3f(d), mi.UInt32(med), mi.Bool(active)
+    rem = mi.Float(dist)
+    T = mi.Spectrum(1.0)
+    while active:
+        shadow_ray = mi.Ray3f(o, d)
+        shadow_ray.maxt = rem
+        si = scene.ray_intersect(shadow_ray, active)
+        if dr.hint(len(lanes) > 0, mode="scalar"):
+            t_end = dr.minimum(si.t, rem)
+            rt, t, t1 = dda_clip(tab, med, o, d, t_end, active & (med != 0))
+            cell, t_next = dda_start(tab, med, o, d, t, rt)
+            tau = -dr.log(1 - sampler.next_1d(rt))
+            while rt:
+                with dr.resume_grad(when=not is_primal):
+                    maj, ctl = dda_majorant(tab, med, cell, rt, minorant=True)
+                    seg_end = dr.minimum(dr.min(t_next), t1)
+                    dtau = (maj - ctl) * (seg_end - t)
+                    col = rt & (dtau > tau)
+                    cross = rt & ~col
+                    t_new = dr.select(col, t + tau / (maj - ctl), seg_end)
+                    T[rt] = T * dr.exp(-ctl * (t_new - t))
+                    tau[cross] = tau - dtau
+                    t[rt] = t_new
+                    cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
+                    rt &= alive
+                    st, _, _ = lanes.properties(med, o + d * t, col)
+                    r = (maj - st) / (maj - ctl)
+                    if dr.hint(not is_primal and adj is not None and dr.grad_enabled(r), mode="scalar"):
+                        dr.backward(r * dr.detach(dr.select(col & (r != 0), adj / r, 0.0)))
+                    T[col] = T * dr.detach(r)
+                    # Russian roulette on a small transmittance (pbrt-v4's rule)
+                    rr = rt & (dr.max(T) < 0.05)
+                    T[rr] = dr.select(sampler.next_1d(rr) < 0.75, 0.0, T / 0.25)
+                    rt &= dr.any(T != 0)
+                    tau[col] = -dr.log(1 - sampler.next_1d(col))
+        cross = active & (si.t < rem)
+        T[cross] = T * si.bsdf().eval_null_transmission(si, cross)
+        rem[cross] = rem - si.t
+        o[cross] = si.spawn_ray(d).o
+        if dr.hint(len(lanes) > 0, mode="scalar"):
+            med[cross & si.is_medium_transition()] = lanes.index(si.target_medium(d))
+        active &= cross & dr.any(T != 0)
+    return T
