@@ -352,7 +352,7 @@ def _npy_header(name, path, size, max_voxels):
             read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
             shape, _, dtype = read(f)
             offset = f.tell()
-    except (ValueError, OSError, EOFError, SyntaxError) as e:
+    except Exception as e:   # numpy parses the header with ast and tokenize: any of their errors
         if str(e).startswith("the magic string") and open(path, "rb").read(2) == b"PK":
             raise error(name, "header", "npz", "is an archive, not a single array") from None
         raise error(name, "header", "npy", "cannot be read (%s)" % str(e).splitlines()[0]) from None

@@ -1,0 +1,236 @@
+"""Property-based fuzzing (hypothesis) of every input surface: volume files, transfer-function
+JSON, the dvr medium's parameters and the command line.
+
+The one property everywhere: an input is either accepted and gives valid values (finite data,
+a validated transfer function, finite optical properties, exit 0 with a file that reads back)
+or refused with an ``InputError`` of one line naming the file (exit 2 with one stderr line on
+the CLI), nothing written; never another exception, a hang or a large allocation.
+
+Examples are derandomized (a fixed seed: the same inputs on every run) and bounded:
+OPTICAL_MODELS_FUZZ_EXAMPLES per property (default 25; ``make fuzz`` runs 500).
+"""
+import gzip
+import io
+import json
+import os
+import re
+import time
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings, strategies as st
+
+import optical_models as om
+from optical_models.errors import InputError
+from optical_models.physics.transfer import TransferFunction as TF
+
+EXAMPLES = int(os.environ.get("OPTICAL_MODELS_FUZZ_EXAMPLES", "25"))
+FUZZ = settings(max_examples=EXAMPLES, derandomize=True, deadline=None, database=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
+                                       HealthCheck.data_too_large])
+SECONDS = 2.0   # no single load may take longer (the hostile cases of issue 16 took 8-150 s)
+
+
+def refused_in_one_line(error, name):
+    event("refused")
+    msg = str(error)
+    assert "\n" not in msg and msg.strip(), msg
+    assert name in msg, (name, msg)
+
+
+# ---------------------------------------------------------------- volume files
+
+def _valid_file(tmp, kind, data):
+    """A valid volume file of ``kind`` holding ``data`` [z, y, x] uint8."""
+    z, y, x = data.shape
+    if kind == "vol":
+        path = tmp / "v.vol"
+        om.save_volume(path, om.Volume(data.astype(np.float32)))
+    elif kind == "npy":
+        path = tmp / "v.npy"
+        np.save(path, data)
+    elif kind in ("raw", "raw.gz"):
+        path = tmp / ("v_%dx%dx%d_uint8.%s" % (x, y, z, kind))
+        blob = data.tobytes()
+        path.write_bytes(gzip.compress(blob) if kind == "raw.gz" else blob)
+    else:
+        encoding = kind.split("-")[1]
+        path = tmp / "v.nrrd"
+        head = "NRRD0004\ntype: uint8\ndimension: 3\nsizes: %d %d %d\nencoding: %s\n\n" % (x, y, z, encoding)
+        body = {"raw": data.tobytes(), "gzip": gzip.compress(data.tobytes()),
+                "ascii": " ".join(map(str, data.ravel())).encode()}[encoding]
+        path.write_bytes(head.encode() + body)
+    return path
+
+
+def _mutate(blob, edits):
+    blob = bytearray(blob)
+    for kind, pos, value in edits:
+        if not blob:
+            break
+        i = pos % len(blob)
+        if kind == "flip":
+            blob[i] = value
+        elif kind == "cut":
+            del blob[i:]
+        else:
+            blob[i:i] = bytes([value]) * (1 + value % 7)
+    return bytes(blob)
+
+
+EDITS = st.lists(st.tuples(st.sampled_from(["flip", "cut", "insert"]), st.integers(0, 10 ** 6), st.integers(0, 255)),
+                 max_size=4)
+
+
+@FUZZ
+@given(kind=st.sampled_from(["vol", "npy", "raw", "raw.gz", "nrrd-raw", "nrrd-gzip", "nrrd-ascii"]),
+       shape=st.tuples(st.integers(1, 4), st.integers(1, 4), st.integers(1, 4)), edits=EDITS)
+def test_mutated_volume_files(tmp_path_factory, kind, shape, edits):
+    tmp = tmp_path_factory.mktemp("vol")
+    data = np.arange(np.prod(shape), dtype=np.uint8).reshape(shape)
+    path = _valid_file(tmp, kind, data)
+    path.write_bytes(_mutate(path.read_bytes(), edits))
+    t0 = time.perf_counter()
+    try:
+        vol = om.load_volume(path)
+    except InputError as e:
+        refused_in_one_line(e, path.name)
+    else:
+        event("accepted")
+        assert vol.data.dtype == np.float32 and np.isfinite(vol.data).all()
+        assert vol.data.shape[:3] == tuple(vol.sizes[::-1])
+        if not edits:
+            np.testing.assert_array_equal(vol.data, data)
+    assert time.perf_counter() - t0 < SECONDS
+
+
+NRRD_FIELDS = {
+    "type": st.sampled_from(["uint8", "float", "short", "int64", "complex", "", "uchar uchar"]),
+    "dimension": st.sampled_from(["3", "4", "2", "0", "-3", "x", "99999999999999999999"]),
+    "sizes": st.sampled_from(["2 2 2", "1 2 2 2", "0 2 2", "-2 2 2", "2000 2000 2000", "2 2", "a b c",
+                              "99999999999999999999 1 1"]),
+    "encoding": st.sampled_from(["raw", "gzip", "bzip2", "ascii", "hex", ""]),
+    "endian": st.sampled_from(["little", "big", "middle"]),
+    "line skip": st.sampled_from(["0", "1", "100000000", "-5", "x", "1.5"]),
+    "byte skip": st.sampled_from(["0", "-1", "-5", "3", "100000000", "x"]),
+    "data file": st.sampled_from(["d.raw", "missing.raw", "/dev/zero", "sub", "LIST", "d%03d.raw", "fifo.raw"]),
+    "spacings": st.sampled_from(["1 1 1", "0 1 1", "nan 1 1", "-1 1 1", "1 1"]),
+    "space origin": st.sampled_from(["(0,0,0)", "(nan,0,0)", "(1,2)"]),
+}
+
+
+NRRD_BASE = {"type": "uint8", "dimension": "3", "sizes": "2 2 2", "encoding": "raw", "data file": "d.raw"}
+
+
+@FUZZ
+@given(changed=st.fixed_dictionaries({}, optional=NRRD_FIELDS), dropped=st.sets(st.sampled_from(sorted(NRRD_BASE))))
+def test_nrrd_headers(tmp_path_factory, changed, dropped):
+    fields = {k: v for k, v in dict(NRRD_BASE, **changed).items() if k not in dropped}
+    tmp = tmp_path_factory.mktemp("nhdr")
+    (tmp / "d.raw").write_bytes(bytes(range(8)))
+    (tmp / "sub").mkdir()
+    os.mkfifo(tmp / "fifo.raw")
+    path = tmp / "h.nhdr"
+    path.write_text("NRRD0004\n" + "".join("%s: %s\n" % kv for kv in fields.items()) + "\n")
+    t0 = time.perf_counter()
+    try:
+        vol = om.load_volume(path)
+    except InputError as e:
+        refused_in_one_line(e, "h.nhdr")
+    else:
+        event("accepted")
+        assert np.isfinite(vol.data).all() and all(s > 0 for s in vol.spacing)
+    assert time.perf_counter() - t0 < SECONDS
+
+
+# ---------------------------------------------------------------- transfer-function JSON
+
+JSON = st.recursive(st.none() | st.booleans() | st.floats() | st.integers(-10 ** 400, 10 ** 400) | st.text(max_size=4),
+                    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+                    max_leaves=8)
+NUMBER = st.floats(-2, 300) | st.sampled_from([0, 1, 255, 1e38, -1e-3, float("nan"), float("inf")])
+VALUE = NUMBER | st.lists(NUMBER, min_size=3, max_size=3) | JSON
+POINT = st.fixed_dictionaries({}, optional={"x": NUMBER | JSON, "tau": VALUE, "alpha": VALUE, "albedo": VALUE,
+                                            "emission": VALUE, "colour": JSON})
+GOOD_POINTS = st.lists(st.tuples(st.floats(0, 255), st.floats(0, 10), st.floats(0, 1), st.floats(0, 5)),
+                       min_size=1, max_size=6).map(
+    lambda rows: [{"x": x, "tau": t, "albedo": a, "emission": e} for x, t, a, e in sorted(rows)])
+TF_CHANGES = st.fixed_dictionaries({}, optional={
+    "field_range": st.sampled_from([[0, 255], [0, 1], [5, 5], [1, 0]]) | JSON,
+    "points": st.lists(POINT, max_size=5) | JSON,
+    "unit": st.sampled_from(["extinction", "opacity", "density"]) | JSON,
+    "opacity_distance": NUMBER | JSON,
+    "name": st.text(max_size=6) | JSON})
+
+
+@FUZZ
+@given(points=GOOD_POINTS, changed=TF_CHANGES, dropped=st.sets(st.sampled_from(["field_range", "points"])))
+def test_transfer_function_json(points, changed, dropped):
+    d = {k: v for k, v in dict({"field_range": [0, 255], "points": points}, **changed).items() if k not in dropped}
+    text = json.dumps(d, allow_nan=True)
+    try:
+        tf = TF.loads(text, "fuzz.json")
+    except InputError as e:
+        refused_in_one_line(e, "fuzz.json")
+        return
+    event("accepted")
+    v = tf.values()
+    assert np.all(np.diff(tf.x) > 0) and np.all(np.diff(tf.x.astype(np.float32)) > 0)
+    assert tf.field_range[0] <= tf.x[0] and tf.x[-1] <= tf.field_range[1]
+    assert all(np.isfinite(a).all() and (a >= 0).all() for a in v.values()) and (v["albedo"] <= 1).all()
+    back = TF.loads(tf.dumps(), "round trip").values()   # what is accepted writes back the same values
+    for key in v:
+        np.testing.assert_allclose(back[key], v[key], rtol=1e-12, atol=1e-300)
+
+
+@FUZZ
+@given(text=st.text(max_size=64) | st.binary(max_size=64).map(lambda b: b.decode("latin-1")))
+def test_transfer_function_text(tmp_path_factory, text):
+    path = tmp_path_factory.mktemp("tf") / "t.json"
+    path.write_text(text, encoding="utf-8", errors="surrogateescape")
+    with pytest.raises(InputError) as info:
+        TF.from_json(path)
+    refused_in_one_line(info.value, "t.json")
+
+
+# ---------------------------------------------------------------- dvr medium parameters
+
+SCALAR = st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from([0.0, 0.5, 1.0, 2.0, -2.0, 1e38])
+PROP = SCALAR | st.just("abc") | st.lists(st.floats(-1, 2), min_size=3, max_size=3) | \
+    st.tuples(st.just("grid"), st.integers(1, 3), st.sampled_from([1, 3]), SCALAR)
+
+
+def _prop(value):
+    if isinstance(value, list):
+        return {"type": "rgb", "value": value}
+    if isinstance(value, tuple):
+        _, n, channels, extreme = value
+        data = np.full((n, n, n, channels), 0.5)
+        data[0, 0, 0, 0] = extreme
+        with np.errstate(over="ignore"):   # a float64 past float32 becomes Inf: one more bad value
+            return {"type": "gridvolume", "data": mi.TensorXf(data.astype(np.float32))}
+    return value
+
+
+@FUZZ
+@given(props=st.fixed_dictionaries({}, optional={"sigma_t": PROP, "albedo": PROP, "emission": PROP,
+                                                 "scale": SCALAR | st.just("abc")}))
+def test_dvr_medium_parameters(props):
+    desc = {"type": "dvr", "id": "fuzz"}
+    desc.update({k: _prop(v) for k, v in props.items()})
+    try:
+        medium = mi.load_dict(desc)
+    except (RuntimeError, InputError) as e:
+        text = str(e)
+        assert not re.search(r"\b(?!Input)[A-Z]\w*Error: ", text), text   # no Python error but InputError
+        from optical_models.app.render import mitsuba_error
+        refused_in_one_line(mitsuba_error(e, "fuzz"), "fuzz")
+        return
+    event("accepted")
+    p = mi.Point3f(*(mi.Float(np.linspace(0.05, 0.95, 5).astype(np.float32)) for _ in range(3)))
+    for q in medium.eval_optical(p):
+        q = np.asarray(q)
+        assert np.isfinite(q).all() and (q >= 0).all(), (props, q)
+    dr.flush_kernel_cache()
