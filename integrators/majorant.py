@@ -104,6 +104,19 @@ def _homogeneous_range(medium):
     return np.full((1, 1, 1), st.max(), np.float32), np.full((1, 1, 1), st.min(), np.float32)
 
 
+def _volume_range(medium, params, bbox):
+    """One cell for a sigma_t that is not a grid: Mitsuba's own majorant (the volume's maximum);
+    the minorant is the smallest channel of a constant volume, else 0."""
+    with dr.suspend_grad():
+        mei = dr.zeros(mi.MediumInteraction3f, 1)
+        hi = float(np.max(np.array(medium.get_majorant(mei))))
+        lo = 0.0
+        if any(k.endswith("sigma_t.value.value") for k in params.keys()):
+            st, _, _ = optical_properties(medium, mi.Point3f(*map(float, bbox.center())), mi.Bool(True))
+            lo = float(np.min(np.array(st)))
+    return np.full((1, 1, 1), hi, np.float32), np.full((1, 1, 1), min(lo, hi), np.float32)
+
+
 def medium_grid(scene, medium, cells, boundary_bbox):
     """(bbox or None for unbounded, res (rx, ry, rz), majorant, minorant) of one medium;
     the grids are numpy [rz, ry, rx] bounds of max- and min-channel extinction."""
@@ -117,11 +130,13 @@ def medium_grid(scene, medium, cells, boundary_bbox):
                else np.zeros_like(grid))
         return bbox, res, grid, low
     params = mi.traverse(medium)
-    key = next(k for k in params.keys() if k.endswith("sigma_t.data"))
-    data = np.array(params[key]) * float(params["scale"]) if "scale" in params else np.array(params[key])
+    key = next((k for k in params.keys() if k.endswith("sigma_t.data")), None)
     bbox = _volume_bbox(medium, boundary_bbox)
     if bbox is None:
         return boundary_bbox, (1, 1, 1), np.zeros((1, 1, 1), np.float32), np.zeros((1, 1, 1), np.float32)
+    if key is None:
+        return (bbox, (1, 1, 1)) + _volume_range(medium, params, bbox)
+    data = np.array(params[key]) * float(params["scale"]) if "scale" in params else np.array(params[key])
     res = grid_resolution(bbox.extents(), data.shape[2::-1], cells)
     grid, low = block_max(data, res), block_max(data, res, np.min)
     if not _verify(medium, bbox, res, grid, low):

@@ -104,3 +104,48 @@ def voxel_size(scene, medium):
     z, y, x = params[key].shape[:3]
     extent = medium_bbox(scene, medium).extents()
     return float(min(extent[0] / x, extent[1] / y, extent[2] / z))
+
+
+class MediumLanes:
+    """The medium lane table: a scene's media numbered 1..n per lane (0 is vacuum).
+
+    Kernels carry a medium as this 1-based ``UInt32`` index instead of a
+    ``MediumPtr``: ``index(ptr)`` maps pointers to indices, ``ptr(idx)`` back,
+    and ``properties(idx, p, active)`` reads ``optical_properties`` of each
+    lane's medium (one symbolic call per medium: ``dr.switch``)."""
+
+    def __init__(self, media):
+        self.media = list(media)
+
+    def __len__(self):
+        return len(self.media)
+
+    def index_of(self, medium):
+        """Scalar index of a scalar medium object (0: None or not in the table)."""
+        if medium is None:
+            return 0
+        return next((k + 1 for k, m in enumerate(self.media) if m.ptr == medium.ptr), 0)
+
+    def index(self, ptr):
+        """Per-lane index of a ``MediumPtr``."""
+        idx = mi.UInt32(0)
+        for k, m in enumerate(self.media):
+            idx = dr.select(ptr == mi.MediumPtr(m), k + 1, idx)
+        return idx
+
+    def ptr(self, idx):
+        """Per-lane ``MediumPtr`` of an index (the medium object itself when there is one)."""
+        if len(self.media) == 1:
+            return self.media[0]
+        ptr = dr.zeros(mi.MediumPtr, dr.width(idx))
+        for k, m in enumerate(self.media):
+            ptr = dr.select(idx == k + 1, mi.MediumPtr(m), ptr)
+        return ptr
+
+    def properties(self, idx, p, active):
+        """(sigma_t, albedo, emission) of each lane's medium at world points p (zero in vacuum)."""
+        p = mi.Point3f(p)        # o + d·t is a Vector3f in the bindings: media need points
+        if len(self.media) == 1:
+            return optical_properties(self.media[0], p, mi.Bool(active) & (idx > 0))
+        targets = [lambda p, active, m=m: optical_properties(m, p, active) for m in self.media]
+        return dr.switch(dr.select(idx > 0, idx - 1, 0), targets, p, active=mi.Bool(active) & (idx > 0))
