@@ -147,6 +147,7 @@ class Marcher:
         self.scene, self.source, self.attenuate = scene, source, attenuate
         self.quadrature, self.jitter, self.rr_threshold, self.end = quadrature, jitter, rr_threshold, end
         self.media = _media.scene_media(scene)
+        self.lanes = _media.MediumLanes(self.media)
         self.steps = [step_size or default_step(scene, m) for m in self.media]
         sensor_medium = scene.sensors()[0].get_medium() if scene.sensors() else None
         self.sensor_index = self.index_of(sensor_medium)
@@ -156,18 +157,10 @@ class Marcher:
     # ---------------------------------------------------------------- media
     def index_of(self, medium):
         """Scalar index (1-based, 0 = vacuum) of a scalar medium object."""
-        if medium is None:
-            return 0
-        for k, m in enumerate(self.media):
-            if m.ptr == medium.ptr:
-                return k + 1
-        return 0
+        return self.lanes.index_of(medium)
 
     def lane_index(self, ptr):
-        idx = mi.UInt32(0)
-        for k, m in enumerate(self.media):
-            idx = dr.select(ptr == mi.MediumPtr(m), k + 1, idx)
-        return idx
+        return self.lanes.index(ptr)
 
     def locate(self, p, d, active=True):
         """Index of the medium each point p is in, from the first surface the
@@ -176,12 +169,7 @@ class Marcher:
         return dr.select(si.is_valid(), self.lane_index(si.target_medium(-d)), 0)
 
     def medium_arg(self, idx):
-        if len(self.media) == 1:
-            return self.media[0]
-        ptr = dr.zeros(mi.MediumPtr, dr.width(idx))
-        for k, m in enumerate(self.media):
-            ptr = dr.select(idx == k + 1, mi.MediumPtr(m), ptr)
-        return ptr
+        return self.lanes.ptr(idx)
 
     def per_medium(self, values, idx):
         if not values:
@@ -195,10 +183,7 @@ class Marcher:
 
     def properties(self, idx, p, active):
         """(sigma_t, albedo, emission) of each lane's medium at p."""
-        if len(self.media) == 1:
-            return _media.optical_properties(self.media[0], p, active)
-        targets = [lambda p, active, m=m: _media.optical_properties(m, p, active) for m in self.media]
-        return dr.switch(dr.select(idx > 0, idx - 1, 0), targets, p, active=active & (idx > 0))
+        return self.lanes.properties(idx, p, active)
 
     def segment(self, idx, o, d, mint, maxt, active):
         """Clip [mint, maxt] to the bbox of each lane's medium: (valid, t0, t1)."""
