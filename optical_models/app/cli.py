@@ -8,35 +8,86 @@
     optical-models models
     optical-models demo [--out DIR]
 
-Exit codes: 0 success, 2 bad input (one-line message, nothing written),
-1 internal error (traceback with --debug).
+Exit codes: 0 success, 2 bad input (one-line message, nothing written; argparse's
+errors too), 1 internal error, 130 interrupted. ``--debug`` (before or after the
+subcommand) shows the traceback of any error, bad input included.
+
+Budgets, each named in the message that refuses it: ``--max-voxels`` (values a
+volume file may hold), ``--max-tf-points`` (transfer-function control points),
+``--max-pixels`` (film size) and ``--max-render-hours`` (estimated render time).
+Options that do not apply to the chosen mode are refused, not ignored.
 """
 import argparse
+import math
 import pathlib
 import sys
 
 from optical_models.errors import InputError
 
 
-def _parse_defines(items):
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors in one line (no usage block) and exit code 2."""
+
+    def error(self, message):
+        self.exit(2, "%s: error: %s (see %s --help)\n" % (self.prog, " ".join(message.split()), self.prog))
+
+
+def count(text):
+    """A positive integer; integral float notation (1e9) is accepted."""
+    try:
+        value = float(text)
+        n = int(value)
+    except (ValueError, OverflowError):
+        raise argparse.ArgumentTypeError("%r is not a positive integer" % text) from None
+    if value != n or n < 1:
+        raise argparse.ArgumentTypeError("%r is not a positive integer" % text)
+    return n
+
+
+def positive(text):
+    """A positive finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("%r is not a number" % text) from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError("%r is not a positive finite number" % text)
+    return value
+
+
+def _parse_defines(items, flag="-D"):
     out = {}
     for item in items or []:
-        if "=" not in item:
-            raise InputError("-D %r: expected name=value" % item)
-        name, value = item.split("=", 1)
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise InputError("%s %r: expected NAME=VALUE with a non-empty name" % (flag, item))
         out[name.strip()] = value
     return out
+
+
+def _refuse(mode, **options):
+    """Refuse every given option (value not None/False) that does not apply to ``mode``."""
+    for name, value in options.items():
+        if value not in (None, False, []):
+            raise InputError("--%s: does not apply %s" % (name.replace("_", "-"), mode))
 
 
 def _volume_scene(args, model):
     from optical_models.app import scene as scene_mod
     from optical_models.physics.transfer import TransferFunction
     from optical_models.io.volumes import load_volume
-    vol = load_volume(args.volume, sizes=args.sizes, dtype=args.dtype, spacing=args.spacing)
+    vol = load_volume(args.volume, sizes=args.sizes, dtype=args.dtype, spacing=args.spacing,
+                      max_voxels=args.max_voxels)
     tf = (TransferFunction.from_json(args.transfer_function) if args.transfer_function
           else TransferFunction.for_volume(vol))
     return scene_mod.scene_for_volume(vol, transfer_function=tf, model=model,
-                                      width=args.width, height=args.height, spp=args.spp)
+                                      width=args.width or 256, height=args.height or 256, spp=args.spp)
+
+
+def _set_budgets(args):
+    from optical_models.io import transfer_json
+    if args.max_tf_points is not None:
+        transfer_json.MAX_POINTS = args.max_tf_points
 
 
 def cmd_render(args):
@@ -46,8 +97,14 @@ def cmd_render(args):
     out = imageio.check_output_path(args.output)
     if bool(args.scene) == bool(args.volume):
         raise InputError("render: give either SCENE.xml or --volume FILE")
+    if args.model and args.integrator:
+        raise InputError("render: --model %s and --integrator %s name the same thing; give one"
+                         % (args.model, args.integrator))
+    _set_budgets(args)
     integrator = None
     if args.volume:
+        if args.define:
+            raise InputError("-D %s: sets a $parameter of a scene XML; it does not apply with --volume" % args.define[0])
         model = args.model or args.integrator or "dvr_emission_absorption"
         render.check_integrator(model)
         scene_dict = _volume_scene(args, model)
@@ -56,11 +113,16 @@ def cmd_render(args):
         except RuntimeError as e:
             raise render.mitsuba_error(e, "%s: cannot build scene" % args.volume) from None
     else:
+        _refuse("to a scene XML, only with --volume (the XML sets its film and media; use -D for its $parameters)",
+                transfer_function=args.transfer_function, width=args.width, height=args.height, sizes=args.sizes,
+                dtype=args.dtype, spacing=args.spacing, max_voxels=args.max_voxels)
         scene = render.load_scene(args.scene, _parse_defines(args.define))
         name = args.integrator or args.model
         if name:
             integrator = render.make_integrator(name)
-    image, seconds = render.render(scene, integrator=integrator, spp=args.spp, progress=not args.quiet)
+    image, seconds = render.render(scene, integrator=integrator, spp=args.spp, progress=not args.quiet,
+                                   max_hours=args.max_render_hours, max_pixels=args.max_pixels,
+                                   where=args.scene or args.volume)
     imageio.write_image(out, image)
     used = integrator or scene.integrator()
     if getattr(used, "last_choice", None) is not None:
@@ -86,13 +148,18 @@ def cmd_compare(args):
     import json
     from optical_models.app import compare
     from optical_models.app import render
-    scene = render.load_scene(args.scene, _parse_defines(args.define))
-    if args.output:
-        out = pathlib.Path(args.output)
-        if out.suffix.lower() != ".png":
-            raise InputError("%s: the compare report is a .png" % out)
+    from optical_models.io.files import atomic_write_text, check_output_path
+    out = check_output_path(args.output, (".png",), "compare report") if args.output else None
+    js = check_output_path(args.json, (".json",), "metrics") if args.json else None
     if args.ladder:
-        rungs, shares = compare.ladder(scene, spp=args.spp or 64, progress=not args.quiet)
+        _refuse("with --ladder (it renders the fixed ladder of rungs)", against=args.against,
+                against_param=args.against_param, against_spp=args.against_spp, integrator=args.integrator,
+                json=args.json)
+    _set_budgets(args)
+    scene = render.load_scene(args.scene, _parse_defines(args.define))
+    budgets = dict(max_hours=args.max_render_hours, max_pixels=args.max_pixels, where=args.scene)
+    if args.ladder:
+        rungs, shares = compare.ladder(scene, spp=args.spp or 64, progress=not args.quiet, **budgets)
         for label, image, seconds in rungs:
             print("%-36s mean %.5f  %.2f s" % (label, float(image.mean()), seconds))
         print("attribution of the final image (share of its mean):")
@@ -102,25 +169,24 @@ def cmd_compare(args):
             compare.report_png(out, [(l, i) for l, i, _ in rungs], rungs[-1][1] - rungs[-2][1],
                                "model ladder (heat map: multiple-scattering share)")
         return 0
-    ours_name = args.integrator
+    ours_name, against_name = args.integrator, args.against or "volpath"
     ours = render.make_integrator(ours_name) if ours_name else None
-    against = render.make_integrator(args.against, {k: _coerce(v) for k, v in
-                                                    _parse_defines(args.against_param).items()})
-    img, t_ours = render.render(scene, integrator=ours, spp=args.spp, progress=not args.quiet)
+    against = render.make_integrator(against_name, {k: _coerce(v) for k, v in
+                                                    _parse_defines(args.against_param, "-A").items()})
+    img, t_ours = render.render(scene, integrator=ours, spp=args.spp, progress=not args.quiet, **budgets)
     ref, t_ref = render.render(scene, integrator=against, spp=args.against_spp or args.spp,
-                               progress=not args.quiet)
+                               progress=not args.quiet, **budgets)
     label = ours_name or scene.integrator().class_name()
     m = compare.metrics(img, ref)
     print("%-28s %10s %12s %10s %9s" % ("", "RMSE", "relMSE", "PSNR dB", "time s"))
     print("%-28s %10.3g %12.3g %10.2f %9.2f" % (label, m["rmse"], m["rel_mse"], m["psnr_db"], t_ours))
-    print("%-28s %10s %12s %10s %9.2f" % (args.against + " (reference)", "-", "-", "-", t_ref))
-    if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(dict(m, time_s=t_ours, reference_time_s=t_ref,
-                                                           integrator=label, against=args.against),
-                                                      indent=2))
-    if args.output:
-        compare.report_png(out, [(label, img), (args.against, ref)], img - ref,
-                           "%s vs %s: RMSE %.3g, PSNR %.1f dB" % (label, args.against, m["rmse"],
+    print("%-28s %10s %12s %10s %9.2f" % (against_name + " (reference)", "-", "-", "-", t_ref))
+    if js:
+        atomic_write_text(js, json.dumps(dict(m, time_s=t_ours, reference_time_s=t_ref, integrator=label,
+                                              against=against_name), indent=2))
+    if out:
+        compare.report_png(out, [(label, img), (against_name, ref)], img - ref,
+                           "%s vs %s: RMSE %.3g, PSNR %.1f dB" % (label, against_name, m["rmse"],
                                                                  m["psnr_db"]))
     return 0
 
@@ -138,12 +204,24 @@ def cmd_models(args):
 
 def cmd_demo(args):
     from optical_models.app.demo import run_demo
-    run_demo(pathlib.Path(args.out), spp=args.spp, size=args.size)
+    out = pathlib.Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError("%s: --out is a file, not a folder" % out)
+    run_demo(out, spp=args.spp, size=args.size)
     return 0
 
 
+def _add_budgets(parser):
+    parser.add_argument("--max-tf-points", type=count, default=None, metavar="N",
+                        help="transfer-function control points allowed (default 4096)")
+    parser.add_argument("--max-pixels", type=count, default=None, metavar="N",
+                        help="film pixels allowed (default 8192x8192)")
+    parser.add_argument("--max-render-hours", type=positive, default=None, metavar="H",
+                        help="refuse a render estimated to take longer (default 2)")
+
+
 def build_parser():
-    p = argparse.ArgumentParser(prog="optical-models", description=__doc__.split("\n")[0])
+    p = _Parser(prog="optical-models", description=__doc__.split("\n")[0])
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--variant", default=None, help="Mitsuba variant (default llvm_ad_rgb or "
                                                     "$OPTICAL_MODELS_VARIANT)")
@@ -156,30 +234,34 @@ def build_parser():
     r.add_argument("--transfer-function", help="transfer function JSON (with --volume)")
     r.add_argument("--model", help="model (integrator) name, see `optical-models models`")
     r.add_argument("--integrator", help="integrator plugin name (overrides the scene's)")
-    r.add_argument("--spp", type=int, default=None, help="samples per pixel")
-    r.add_argument("--width", type=int, default=256)
-    r.add_argument("--height", type=int, default=256)
+    r.add_argument("--spp", type=count, default=None, help="samples per pixel")
+    r.add_argument("--width", type=count, default=None, help="image width with --volume (default 256)")
+    r.add_argument("--height", type=count, default=None, help="image height with --volume (default 256)")
     r.add_argument("--sizes", type=int, nargs=3, metavar=("X", "Y", "Z"), help="raw volume sizes")
     r.add_argument("--dtype", help="raw volume dtype (uint8 int16 uint16 float16 float32)")
     r.add_argument("--spacing", type=float, nargs=3, metavar=("SX", "SY", "SZ"))
+    r.add_argument("--max-voxels", type=count, default=None, metavar="N",
+                   help="values a volume file may hold (default 2^28)")
+    _add_budgets(r)
     r.add_argument("-D", "--define", action="append", metavar="NAME=VALUE", help="scene parameter")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_render)
 
     c = sub.add_parser("compare", help="render a scene with two integrators and compare")
     c.add_argument("scene", help="Mitsuba scene XML")
-    c.add_argument("--against", default="volpath", help="reference integrator (default volpath)")
+    c.add_argument("--against", default=None, help="reference integrator (default volpath)")
     c.add_argument("-A", "--against-param", action="append", metavar="NAME=VALUE",
                    help="parameter of the reference integrator, e.g. max_depth=2")
     c.add_argument("--integrator", help="our integrator (default: the scene's)")
-    c.add_argument("--spp", type=int, default=None)
-    c.add_argument("--against-spp", type=int, default=None)
+    c.add_argument("--spp", type=count, default=None)
+    c.add_argument("--against-spp", type=count, default=None)
     c.add_argument("--ladder", action="store_true",
                    help="render every rung and attribute the image to each physical effect")
     c.add_argument("-o", "--output", help="report PNG (side by side + error heat map)")
     c.add_argument("--json", help="write the metrics as JSON")
     c.add_argument("-D", "--define", action="append", metavar="NAME=VALUE", help="scene parameter")
     c.add_argument("-q", "--quiet", action="store_true")
+    _add_budgets(c)
     c.set_defaults(func=cmd_compare)
 
     from optical_models.app.fit_cli import add_fit_parser
@@ -192,9 +274,11 @@ def build_parser():
 
     d = sub.add_parser("demo", help="render the embedded default volume with every model")
     d.add_argument("--out", default="out")
-    d.add_argument("--spp", type=int, default=16)
-    d.add_argument("--size", type=int, default=256)
+    d.add_argument("--spp", type=count, default=16)
+    d.add_argument("--size", type=count, default=256)
     d.set_defaults(func=cmd_demo)
+    for command in sub.choices.values():   # --debug also after the subcommand
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
     return p
 
 
@@ -206,6 +290,9 @@ def main(argv=None):
         use(args.variant)
         return args.func(args)
     except InputError as e:
+        if args.debug:
+            import traceback
+            traceback.print_exc()
         print("optical-models: error: %s" % e, file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -39,17 +39,18 @@ def report_png(path, panels, error_image, title):
     save_figure(fig, path)
 
 
-def ladder(scene, spp=64, progress=False):
+def ladder(scene, spp=64, progress=False, **budgets):
     """Render every rung on ``scene``; returns [(label, image, seconds)] and the attribution shares.
 
     Shares are the mean of each rung-to-rung difference divided by the mean
-    of the last rung (so they sum to 1 with the background share).
+    of the last rung (so they sum to 1 with the background share). ``budgets``
+    (max_hours, max_pixels) go to each ``render``.
     """
     from optical_models.app.render import make_integrator, render
     rungs = []
     for label, name, params in LADDER:
         image, seconds = render(scene, integrator=make_integrator(name, params), spp=spp,
-                                progress=progress)
+                                progress=progress, **budgets)
         rungs.append((label, image, seconds))
     total = float(np.mean(rungs[-1][1])) or 1.0
     shares = {rungs[0][0]: float(np.mean(rungs[0][1])) / total}

@@ -2,8 +2,16 @@
 
 Rendering with many samples is split into passes with a progress bar; passes use
 distinct seeds and are averaged, which equals one render with the total sample count
-in expectation.
+in expectation. The first pass's time gives an estimate: above ``max_hours``
+(default ``MAX_RENDER_HOURS``, raised with ``--max-render-hours``) the render is
+refused, above a minute the estimate is printed (also with ``-q``).
+
+``check_scene`` runs before any pass: a sensor, a film of at least 1x1 and at most
+``MAX_PIXELS`` (``--max-pixels``), a sample count >= 1, and Mitsuba's own media
+(``homogeneous``, ``heterogeneous``) with finite values (sigma_t >= 0, albedo in
+[0, 1], scale finite and >= 0), refused in the same one line as the ``dvr`` medium.
 """
+import sys
 import time
 
 import numpy as np
@@ -24,11 +32,49 @@ def _input_error_in(e):
     return None
 
 
-def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_budget_s=2.0):
+MAX_RENDER_HOURS = 2.0      # estimated render time above which a render is refused
+MAX_PIXELS = 8192 * 8192    # film pixels above which a render is refused
+WARN_SECONDS = 60.0         # estimated render time above which the estimate is printed
+
+
+def check_scene(scene, where="scene", max_pixels=None):
+    """Refuse a scene that cannot render: no sensor, an empty or huge film, bad values in Mitsuba's media."""
+    import mitsuba as mi
+    from optical_models.plugins.medium import DVRMedium, validate_values
+    if not scene.sensors():
+        raise InputError("%s: the scene has no sensor (add a <sensor> with a <film>)" % where)
+    w, h = (int(n) for n in scene.sensors()[0].film().crop_size())
+    if min(w, h) < 1:
+        raise InputError("%s: film size %dx%d is empty; width and height must be >= 1" % (where, w, h))
+    limit = MAX_PIXELS if max_pixels is None else max_pixels
+    if w * h > limit:
+        raise InputError("%s: film size %dx%d has %d pixels, over the budget of %d (raise it with --max-pixels)"
+                         % (where, w, h, w * h, limit))
+    media = {}
+    for shape in scene.shapes():
+        for medium in (shape.interior_medium(), shape.exterior_medium()):
+            if medium is not None and not isinstance(medium, DVRMedium):
+                media[id(medium)] = medium
+    for medium in media.values():
+        label = "%s: medium '%s' (%s)" % (where, medium.id() or "<no id>", medium.class_name())
+        params = mi.traverse(medium)
+        for key in params.keys():
+            quantity = key.split(".")[0]
+            if quantity == "scale" or (quantity in ("sigma_t", "albedo") and key.endswith((".data", ".value"))):
+                value = params[key]
+                values = np.asarray(value.numpy() if hasattr(value, "numpy") else value, np.float64)
+                validate_values(quantity, values if values.ndim == 4 else np.atleast_1d(values).ravel(), label)
+
+
+def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_budget_s=2.0, max_hours=None,
+           max_pixels=None, where="scene"):
     """Render the scene's first sensor; see ``_render``. An InputError raised by a plugin
-    during rendering (wrapped by Dr.Jit's custom operation) is re-raised as itself."""
+    during rendering (wrapped by Dr.Jit's custom operation) is re-raised as itself.
+    ``where`` names the scene (its file) in error messages."""
     try:
-        return _render(scene, integrator, spp, seed, progress, pass_budget_s)
+        check_scene(scene, where, max_pixels)
+        return _render(scene, integrator, spp, seed, progress, pass_budget_s,
+                       MAX_RENDER_HOURS if max_hours is None else max_hours, where)
     except Exception as e:
         cause = _input_error_in(e)
         if cause is None or cause is e:
@@ -36,7 +82,7 @@ def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_budget_
         raise InputError(str(cause)) from None
 
 
-def _render(scene, integrator, spp, seed, progress, pass_budget_s):
+def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, where):
     """Render the scene's first sensor; returns (image [h,w,C] float32, seconds).
 
     With a progress bar when the estimated total time exceeds a few seconds.
@@ -44,15 +90,26 @@ def _render(scene, integrator, spp, seed, progress, pass_budget_s):
     import drjit as dr
     import mitsuba as mi
     sensor = scene.sensors()[0]
+    if spp is not None and (isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp < 1):
+        raise InputError("spp: %r is not a positive sample count" % (spp,))
     total = int(spp or sensor.sampler().sample_count())
     if total < 1:
-        raise InputError("spp: %r is not a positive sample count" % spp)
+        raise InputError("%s: sampler: sample_count %d is not a positive sample count (set it >= 1, or pass --spp)"
+                         % (where, total))
     t0 = time.perf_counter()
     first = min(total, 4)
     acc = np.array(mi.render(scene, integrator=integrator, spp=first, seed=seed), np.float64) * first
     done, elapsed = first, time.perf_counter() - t0
     if done < total:
         per_spp = elapsed / done
+        estimate = per_spp * total
+        if estimate > max_hours * 3600:
+            raise InputError("spp: %d samples per pixel would take about %.3g h (%.3g s per sample measured), over "
+                             "the limit of %g h (raise it with --max-render-hours)"
+                             % (total, estimate / 3600, per_spp, max_hours))
+        if estimate > WARN_SECONDS:
+            print("optical-models: warning: %d spp will take about %.0f s (%.3g s per sample)"
+                  % (total, estimate, per_spp), file=sys.stderr)
         chunk = int(max(1, min(total - done, pass_budget_s / max(per_spp, 1e-9))))
         bar = None
         if progress and per_spp * (total - done) > 3.0:

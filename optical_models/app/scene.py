@@ -6,8 +6,11 @@ and above, close enough that the box's inscribed content fills the view; one
 directional light comes from above the camera, and a constant background
 supplies I0 (Max's "background intensity" seen through the volume).
 """
+import os
+
 import numpy as np
 
+from optical_models.errors import InputError
 from optical_models.fitting.views import DEFAULT_FOV, orbit_origin
 
 DEFAULT_VIEW = np.array([0.9, 0.55, 1.6])
@@ -28,6 +31,15 @@ def scene_for_volume(vol, transfer_function=None, model="dvr_emission_absorption
     background:        constant background radiance (float or RGB), default 0.1.
     """
     import mitsuba as mi
+    name = os.path.basename(vol.path or "") or "<array>"
+    if transfer_function is not None and vol.channels != 1:
+        raise InputError("%s: field 'data': %d channels; a transfer function classifies a one-channel volume"
+                         % (name, vol.channels))
+    if transfer_function is None and vol.channels not in (1, 3):
+        raise InputError("%s: field 'data': %d channels; sigma_t takes 1 (grey) or 3 (RGB)" % (name, vol.channels))
+    for field, value in (("width", width), ("height", height), ("spp", 16 if spp is None else spp)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise InputError("scene_for_volume: field '%s': %r is not a positive integer" % (field, value))
     T = mi.ScalarTransform4f
     lo, hi = (np.asarray(b, float) for b in vol.bbox)
     center, half = (lo + hi) / 2, (hi - lo) / 2

@@ -42,11 +42,11 @@ def umask():
 def check_output_path(path, suffixes=None, what="output"):
     """``path`` as a Path if a file can be written there, else ``InputError`` (checked before any work)."""
     path = pathlib.Path(os.fsdecode(path))
+    if path.is_dir():
+        raise InputError("%s: the %s path is a directory; name a file" % (path, what))
     if suffixes and path.suffix.lower() not in suffixes:
         raise InputError("%s: %s format %r is not supported (use %s)"
                          % (path, what, path.suffix, " or ".join(suffixes)))
-    if path.is_dir():
-        raise InputError("%s: the %s path is a directory; name a file" % (path, what))
     parent = path.parent
     if not parent.is_dir():
         blocker = next((p for p in [parent, *parent.parents] if p.exists()), None)

@@ -3,7 +3,11 @@
 ``MODELS`` is the table of the project's integrators (Max's ladder, DESIGN.md) with one line
 each; ``available_models()`` says which are registered for the current variant;
 ``load_scene`` reads a scene XML and ``make_integrator`` builds an integrator by name.
+Mitsuba's error texts keep their cause in the one line: the nested line of an
+``<include>``, the list of unused ``-D`` parameters, the ``.vol`` file a gridvolume
+could not read (Mitsuba says only "Invalid volume file!").
 """
+import os
 import pathlib
 import re
 
@@ -44,14 +48,42 @@ def check_integrator(name):
         raise InputError("integrator %r: unknown integrator or model (known: %s)" % (name, known))
 
 
+def mitsuba_text(text):
+    """One line from a Mitsuba error: source tags dropped, a nested cause (the last line) kept."""
+    lines = [re.sub(r"^\[[^\]]*\]\s*", "", line.strip()) for line in text.strip().splitlines() if line.strip()]
+    if not lines:
+        return ""
+    if len(lines) > 1 and lines[0].endswith(":"):
+        rest = lines[1:]
+        if all(line.startswith("- ") for line in rest):   # "Found unused parameters:" and its list
+            return "%s %s" % (lines[0], ", ".join(line[2:] for line in rest))
+        return rest[-1]
+    return lines[0]
+
+
 def mitsuba_error(e, where):
     """An InputError for a Mitsuba RuntimeError (an InputError raised inside a plugin keeps its text)."""
     text = str(e).strip()
     if "InputError: " in text:
         msg = text.rsplit("InputError: ", 1)[1].strip().splitlines()[0]
     else:
-        msg = re.sub(r"^\[[^\]]*\]\s*", "", text.splitlines()[0] if text else "")
+        msg = mitsuba_text(text)
     return InputError("%s: %s" % (where, msg))
+
+
+def _bad_vol_file(path, defines):
+    """The error of the first .vol file named in a scene XML whose header does not read, or None."""
+    from optical_models.io.volume_formats import read_vol_header
+    text = path.read_text(errors="replace")
+    for name, value in (defines or {}).items():
+        text = text.replace("$" + name, str(value))
+    for filename in re.findall(r"value\s*=\s*[\"']([^\"']+\.vol)[\"']", text):
+        full = pathlib.Path(filename) if os.path.isabs(filename) else path.parent / filename
+        try:
+            read_vol_header(full.name, str(full))
+        except InputError as err:
+            return err
+    return None
 
 
 def load_scene(path, defines=None):
@@ -63,6 +95,12 @@ def load_scene(path, defines=None):
     try:
         return mi.load_file(str(path), **(defines or {}))
     except RuntimeError as e:
+        bad = _bad_vol_file(path, defines) if "Invalid volume file" in str(e) else None
+        if bad is not None:
+            raise InputError("%s: cannot load scene: %s" % (path, bad)) from None
+        if "Found unused parameters" in str(e):
+            raise InputError("%s: cannot load scene: %s (a -D names no $parameter of the scene)"
+                             % (path, mitsuba_text(str(e)))) from None
         raise mitsuba_error(e, "%s: cannot load scene" % path) from None
 
 

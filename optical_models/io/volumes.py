@@ -186,7 +186,7 @@ def save_volume(path, vol):
 
     def verify(tmp):   # the header reads back and the size is the header's
         back = read_vol(name, str(tmp), vol.data.size)[0] if ext == ".vol" else np.load(tmp, mmap_mode="r")
-        if back.shape != vol.data.shape:
+        if back.shape[:3] != vol.data.shape[:3] or back.size != vol.data.size:
             raise ValueError("shape %s read back, not %s" % (back.data.shape, vol.data.shape))
     atomic_write(path, write, verify)
 
