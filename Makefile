@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test fuzz bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,10 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q tests
+
+# The property-based suite of tests/test_fuzz.py with 500 examples per property (make test runs 25).
+fuzz: setup
+	OPTICAL_MODELS_FUZZ_EXAMPLES=500 $(PY) -m pytest -q tests/test_fuzz.py
 
 bench: setup
 	$(PY) -m benchmarks.ladder
