@@ -1,6 +1,13 @@
-"""The ``optical-models fit`` command: arguments, the scene or generated orbit, and the run."""
+"""The ``optical-models fit`` command: arguments, the scene or generated orbit, and the run.
+
+Counts and sizes are positive integers, the learning rate and time budget positive finite
+numbers (argparse refuses others in one line); the output folder is created only after the
+inputs are read, and removed again, when still empty, if the run fails.
+"""
+import math
 import pathlib
 
+from optical_models.app.cli import count, positive
 from optical_models.errors import InputError
 from optical_models.fitting.fit import LM_DENSE_MAX, LM_SOLVERS, LOSSES, OPTIMISERS, PARAMETERISATIONS, fit
 from optical_models.fitting.outputs import write_outputs
@@ -30,16 +37,16 @@ def add_fit_parser(subparsers):
                                                            "%d unknowns" % LM_DENSE_MAX)
     f.add_argument("--parameterisation", choices=PARAMETERISATIONS, default="log")
     f.add_argument("--loss", choices=LOSSES, default="l2")
-    f.add_argument("--coarse-to-fine", type=int, nargs="+", metavar="RES", help="grid resolutions fitted first")
+    f.add_argument("--coarse-to-fine", type=count, nargs="+", metavar="RES", help="grid resolutions fitted first")
     f.add_argument("--tv-weight", type=float, default=0.0)
-    f.add_argument("--steps", type=int, default=50, help="solver steps per level")
-    f.add_argument("--time-budget", type=float, default=None, metavar="S")
-    f.add_argument("--lr", type=float, default=0.05, help="Adam learning rate")
-    f.add_argument("--spp", type=int, default=4)
-    f.add_argument("--render-targets", type=int, metavar="N",
+    f.add_argument("--steps", type=count, default=50, help="solver steps per level")
+    f.add_argument("--time-budget", type=positive, default=None, metavar="S")
+    f.add_argument("--lr", type=positive, default=0.05, help="Adam learning rate")
+    f.add_argument("--spp", type=count, default=4)
+    f.add_argument("--render-targets", type=count, metavar="N",
                    help="with --volume: render it as given from an orbit of N views (+ the held-out one) "
                         "into --out as target_XX.exr and held_out.exr, and stop")
-    f.add_argument("--size", type=int, default=64, help="image size of --render-targets views")
+    f.add_argument("--size", type=count, default=64, help="image size of --render-targets views")
     f.add_argument("-o", "--out", required=True, help="output folder")
     f.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_fit)
@@ -101,16 +108,29 @@ def _cli_scene(args):
 
 def cmd_fit(args):
     """The ``optical-models fit`` command; returns the exit code."""
-    from optical_models.io import imageio
     out = pathlib.Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError("%s: --out is a file, not a folder" % out)
+    if not (math.isfinite(args.tv_weight) and args.tv_weight >= 0):
+        raise InputError("--tv-weight %r: must be finite and >= 0" % args.tv_weight)
     init = _parse_init(args.init)
     unknown = set(init) - set(args.fit)
     if unknown:
         raise InputError("--init %s: not one of the fitted parameters (%s)" % (sorted(unknown)[0], " ".join(args.fit)))
     scene, sensors, held, vol, tf = _cli_scene(args)
-    out.mkdir(parents=True, exist_ok=True)
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        return _run(args, out, init, scene, sensors, held, vol, tf)
+    except BaseException:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        raise
+
+
+def _run(args, out, init, scene, sensors, held, vol, tf):
+    from optical_models.io import imageio
+    imageio.check_output_path(out / "held_out.exr")   # a writable folder, before any render
     model = args.model if args.scene else (args.model or "dvr_emission_absorption")
     if args.render_targets:
         from optical_models.io.scenes import make_integrator
