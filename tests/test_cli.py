@@ -6,6 +6,7 @@ show no traceback, and leave no output file behind.
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -178,3 +179,215 @@ def test_compare_report_and_ladder(tmp_path):
     assert proc.returncode == 0, proc.stderr
     shares = [float(l.split()[-1].rstrip("%")) for l in proc.stdout.splitlines() if l.endswith("%")]
     assert len(shares) == 5 and abs(sum(shares) - 100) < 1.0
+
+
+# ---- issue 16: every case of the hostile-user run, in process (main(argv): one Python, fast)
+
+SCENE_OK = """<scene version="3.0.0">
+  <default name="res" value="8"/>
+  <integrator type="volpath"><integer name="max_depth" value="1"/></integrator>
+  <sensor type="perspective">
+    <transform name="to_world"><lookat origin="0,0,4" target="0,0,0" up="0,1,0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/></film>
+    %s
+  </sensor>
+  <emitter type="constant"/>
+  <shape type="cube"><bsdf type="null"/>%s</shape>
+</scene>"""
+HOMOGENEOUS = '<medium type="homogeneous" name="interior"><rgb name="sigma_t" value="1"/></medium>'
+
+
+def main_cli(capsys, *args):
+    """(exit code, stderr lines) of the CLI's main() in this process."""
+    from optical_models.app.cli import main
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    return code, [line for line in err.splitlines() if line.strip()]
+
+
+def refused(capsys, *args, fragments=()):
+    code, lines = main_cli(capsys, *args)
+    assert code == 2 and len(lines) == 1 and "Traceback" not in lines[0], (code, lines)
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+    return lines[0]
+
+
+def scene_file(tmp_path, name="s.xml", sampler="", medium=HOMOGENEOUS, body=None):
+    path = tmp_path / name
+    path.write_text(body if body is not None else SCENE_OK % (sampler, medium))
+    return path
+
+
+def test_full_disk_leaves_no_file(tmp_path, capsys, monkeypatch):
+    """A 64 KB tmpfs filled up (root), else ENOSPC injected into the writer: exit 2, no file."""
+    import errno
+    import subprocess as sp
+    xml = scene_file(tmp_path)
+    full = tmp_path / "full"
+    full.mkdir()
+    mounted = os.geteuid() == 0 and sp.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(full)],
+                                           capture_output=True).returncode == 0
+    try:
+        if mounted:
+            with open(full / "fill", "wb", buffering=0) as f:   # every block
+                try:
+                    while True:
+                        f.write(b"\0" * 1024)
+                except OSError as e:
+                    assert e.errno == errno.ENOSPC
+        else:
+            from optical_models.io import imageio
+
+            def no_space(path, image):
+                open(path, "wb").close()   # what OpenEXR left behind: an empty file
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            monkeypatch.setattr(imageio, "_write", no_space)
+        for ext in (".exr", ".png"):
+            refused(capsys, "render", xml, "-o", full / ("x" + ext), "--spp", 1, "-q",
+                    fragments=("x" + ext, "disk full"))
+        assert sorted(p.name for p in full.iterdir()) == (["fill"] if mounted else [])
+    finally:
+        if mounted:
+            sp.run(["umount", str(full)], check=True)
+
+
+def test_output_paths_refused_before_rendering(tmp_path, capsys):
+    import subprocess as sp
+    nosensor = scene_file(tmp_path, "nosensor.xml", body="<scene version='3.0.0'/>")   # fails only when loaded
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "dir.exr").mkdir()
+    refused(capsys, "render", nosensor, "-o", tmp_path / "file" / "x.exr", fragments=("is a file, not a folder",))
+    refused(capsys, "render", nosensor, "-o", tmp_path / "dir.exr", fragments=("dir.exr", "is a directory"))
+    refused(capsys, "render", nosensor, "-o", tmp_path / "no" / "x.exr", fragments=("does not exist",))
+    refused(capsys, "compare", nosensor, "-o", tmp_path / "no" / "r.png", fragments=("r.png", "does not exist"))
+    refused(capsys, "compare", nosensor, "--json", tmp_path / "no" / "r.json", fragments=("r.json", "does not exist"))
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    mounted = os.geteuid() == 0 and sp.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)],
+                                           capture_output=True).returncode == 0
+    if not mounted:
+        if os.geteuid() == 0:
+            pytest.skip("root without mount: a read-only folder cannot be made")
+        ro.chmod(0o555)
+    try:
+        refused(capsys, "render", nosensor, "-o", ro / "x.exr", fragments=("is not writable",))
+    finally:
+        sp.run(["umount", str(ro)], check=True) if mounted else ro.chmod(0o755)
+
+
+def test_written_images_get_the_umask_and_read_back(tmp_path, capsys):
+    xml = scene_file(tmp_path)
+    old = os.umask(0o022)
+    try:
+        code, lines = main_cli(capsys, "render", xml, "-o", tmp_path / "o.png", "--spp", 1, "-q")
+    finally:
+        os.umask(old)
+    assert code == 0, lines
+    assert (tmp_path / "o.png").stat().st_mode & 0o777 == 0o644   # mkstemp made 0600
+
+
+def test_nonfinite_images_are_not_written(tmp_path):
+    from optical_models.errors import InputError
+    from optical_models.io.imageio import write_image
+    image = np.ones((4, 4, 3), np.float32)
+    image[2, 1, 0] = np.inf
+    image[3, 3, 2] = np.nan
+    with pytest.raises(InputError, match=r"x.exr: the image has 2 non-finite values .* pixel \(x 1, y 2\)"):
+        write_image(tmp_path / "x.exr", image)
+    assert not list(tmp_path.iterdir())
+
+
+def test_argument_errors_are_one_line(tmp_path, capsys):
+    xml = scene_file(tmp_path)
+    out = tmp_path / "o.exr"
+    for args, fragment in (((xml, "--spp", 0), "--spp: '0' is not a positive integer"),
+                           ((xml, "--spp", "abc"), "--spp: 'abc'"),
+                           (("--volume", "v.npy", "--width", 0), "--width: '0'"),
+                           (("--volume", "v.npy", "--height", -3), "--height"),
+                           ((xml, "--bogus"), "unrecognized arguments: --bogus")):
+        refused(capsys, "render", *args, "-o", out, fragments=(fragment,))
+    refused(capsys, "compare", xml, "--against-spp", 0, fragments=("--against-spp",))
+    refused(capsys, "nonsense", fragments=("invalid choice",))
+    for args, fragment in ((("--size", 0), "--size"), (("--time-budget", -5), "--time-budget"),
+                           (("--coarse-to-fine", 0, 3), "--coarse-to-fine"), (("--lr", "nan"), "--lr")):
+        refused(capsys, "fit", "--volume", "v.npy", "--render-targets", 2, "-o", tmp_path / "f", *args,
+                fragments=(fragment,))
+    assert not out.exists() and not (tmp_path / "f").exists()
+
+
+def test_spp_that_would_take_hours_is_refused_with_an_estimate(tmp_path, capsys):
+    xml = scene_file(tmp_path)
+    line = refused(capsys, "render", xml, "-o", tmp_path / "o.exr", "--spp", "1e9", "-q",
+                   fragments=("spp: 1000000000 samples per pixel would take about", "--max-render-hours"))
+    assert re.search(r"about [\d.e+]+ h \([\d.e+-]+ s per sample measured\)", line), line
+    refused(capsys, "render", xml, "-o", tmp_path / "o.exr", "-D", "res=100000",
+            fragments=("100000x100000", "--max-pixels"))
+
+
+def test_scene_errors_keep_their_cause(tmp_path, capsys):
+    out = tmp_path / "o.exr"
+    xml = scene_file(tmp_path)
+    inc = scene_file(tmp_path, "inc.xml", body='<scene version="3.0.0"><include filename="nothere.xml"/></scene>')
+    refused(capsys, "render", inc, "-o", out, fragments=("inc.xml", 'included file "nothere.xml" not found'))
+    refused(capsys, "render", xml, "-o", out, "-D", "=5", fragments=("-D '=5'", "non-empty name"))
+    refused(capsys, "render", xml, "-o", out, "-D", "unused=1", fragments=("s.xml", "$unused=1"))
+    (tmp_path / "bad.vol").write_bytes(b"XYZ" + bytes(60))
+    bad = scene_file(tmp_path, "badvol.xml", medium='<medium type="heterogeneous" name="interior"><volume '
+                     'type="gridvolume" name="sigma_t"><string name="filename" value="bad.vol"/></volume></medium>')
+    refused(capsys, "render", bad, "-o", out, fragments=("badvol.xml", "bad.vol: field 'header'"))
+    nosensor = scene_file(tmp_path, "nosensor.xml", body="<scene version='3.0.0'/>")
+    refused(capsys, "render", nosensor, "-o", out, fragments=("nosensor.xml", "no sensor"))
+    zero = scene_file(tmp_path, "zero.xml", sampler='<sampler type="independent"><integer name="sample_count" '
+                      'value="0"/></sampler>')
+    refused(capsys, "render", zero, "-o", out, fragments=("zero.xml", "sample_count 0"))
+    refused(capsys, "compare", xml, "-A", "max_depth", fragments=("-A 'max_depth'",))
+    (tmp_path / "vdir").mkdir()
+    refused(capsys, "render", "--volume", str(tmp_path / "vdir") + "/", "-o", out, fragments=("vdir",))
+    assert not out.exists()
+
+
+def test_mitsuba_media_with_bad_values(tmp_path, capsys):
+    import mitsuba as mi
+    out = tmp_path / "o.exr"
+    for name, medium, fragment in (
+            ("neg.xml", '<medium type="homogeneous" name="interior"><float name="sigma_t" value="-1"/></medium>',
+             "'sigma_t'"),
+            ("scale.xml", '<medium type="homogeneous" name="interior"><float name="scale" value="-2"/></medium>',
+             "'scale'")):
+        refused(capsys, "render", scene_file(tmp_path, name, medium=medium), "-o", out,
+                fragments=(name, "HomogeneousMedium", fragment, "must be finite and >= 0"))
+    grid = np.ones((2, 2, 2, 1), np.float32)
+    grid[1, 0, 1, 0] = np.nan
+    mi.VolumeGrid(grid).write(str(tmp_path / "nan.vol"))
+    nan = scene_file(tmp_path, "nan.xml", medium='<medium type="heterogeneous" name="interior"><volume '
+                     'type="gridvolume" name="sigma_t"><string name="filename" value="nan.vol"/></volume></medium>')
+    refused(capsys, "render", nan, "-o", out, fragments=("nan.xml", "HeterogeneousMedium", "[1, 0, 1, 0]", "nan"))
+    assert not out.exists()
+
+
+def test_options_that_do_not_apply_are_refused(tmp_path, capsys, small_vol):
+    xml = scene_file(tmp_path)
+    out = tmp_path / "o.exr"
+    for args, fragment in (((xml, "--width", 8), "--width: does not apply to a scene XML"),
+                           ((xml, "--transfer-function", "t.json"), "--transfer-function: does not apply"),
+                           ((xml, "--model", "dvr_absorption", "--integrator", "volpath"), "name the same thing"),
+                           (("--volume", small_vol, "-D", "a=1"), "-D a=1: sets a $parameter of a scene XML")):
+        refused(capsys, "render", *args, "-o", out, fragments=(fragment,))
+    refused(capsys, "compare", xml, "--ladder", "-A", "max_depth=2", fragments=("--against-param: does not apply",))
+    refused(capsys, "compare", xml, "--ladder", "--json", tmp_path / "m.json", fragments=("--json: does not apply",))
+    for channels in (2, 5):
+        np.save(tmp_path / ("c%d.npy" % channels), np.ones((4, 4, 4, channels), np.float32))
+        tf = tmp_path / "tf.json"
+        tf.write_text(json.dumps({"field_range": [0, 1], "points": [{"x": 0, "tau": 1}]}))
+        refused(capsys, "render", "--volume", tmp_path / ("c%d.npy" % channels), "--transfer-function", tf,
+                "-o", out, fragments=("c%d.npy" % channels, "%d channels" % channels, "one-channel"))
+    assert not out.exists()
+
+
+def test_debug_after_the_subcommand_shows_the_traceback(tmp_path, capsys):
+    code, lines = main_cli(capsys, "render", tmp_path / "none.xml", "-o", tmp_path / "o.exr", "--debug")
+    assert code == 2 and lines[0].startswith("Traceback") and "none.xml: scene file not found" in lines[-1]
