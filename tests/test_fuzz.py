@@ -234,3 +234,74 @@ def test_dvr_medium_parameters(props):
         q = np.asarray(q)
         assert np.isfinite(q).all() and (q >= 0).all(), (props, q)
     dr.flush_kernel_cache()
+
+
+# ---------------------------------------------------------------- the command line
+
+GOOD_TOKEN = st.sampled_from(["1", "2", "4", "res=4"])
+TOKEN = GOOD_TOKEN | st.sampled_from(["0", "-1", "1e9", "1e-9", "nan", "abc", "", "=5", "x=1"])
+OPTION = st.one_of(
+    st.tuples(st.sampled_from(["--spp", "--width", "--height", "--max-voxels", "--max-tf-points", "--max-pixels",
+                               "--max-render-hours", "-D", "--dtype"]), TOKEN),
+    st.tuples(st.sampled_from(["--model", "--integrator"]),
+              st.sampled_from(["dvr_absorption", "dvr_emission_absorption", "volpath", "dvr_nope", ""])),
+    st.tuples(st.just("--transfer-function"), st.sampled_from(["tf.json", "bad_tf.json", "missing.json", "sub"])),
+    st.tuples(st.sampled_from(["--sizes", "--spacing"]), TOKEN, TOKEN, TOKEN),
+    st.tuples(st.sampled_from(["-q", "--debug", "--bogus"])))
+SOURCE = st.sampled_from([("s.xml",), ("--volume", "v.npy")]) | \
+    st.sampled_from([("missing.xml",), ("nosensor.xml",), ("--volume", "v4.npy"), ("--volume", "missing.nhdr"),
+                     ("--volume", "sub/"), ()])
+OUTPUT = st.sampled_from(["out.exr", "out.png"]) | st.sampled_from(["out.tiff", "sub", "missing/out.exr",
+                                                                    "file/out.png"])
+FUZZ_SCENE = """<scene version="3.0.0"><default name="res" value="6"/>
+  <integrator type="volpath"><integer name="max_depth" value="1"/></integrator>
+  <sensor type="perspective"><transform name="to_world"><lookat origin="0,0,4" target="0,0,0" up="0,1,0"/>
+  </transform><film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/>
+  </film></sensor><emitter type="constant"/>
+  <shape type="cube"><bsdf type="null"/><medium type="dvr" name="interior"><float name="sigma_t" value="1"/>
+  </medium></shape></scene>"""
+
+
+@FUZZ
+@given(source=SOURCE, output=OUTPUT, options=st.lists(OPTION, max_size=3))
+def test_render_command_line(tmp_path_factory, capsys, source, output, options):
+    from optical_models.app.cli import main
+    from optical_models.io.imageio import read_image
+    tmp = tmp_path_factory.mktemp("cli")
+    (tmp / "s.xml").write_text(FUZZ_SCENE)
+    (tmp / "nosensor.xml").write_text("<scene version='3.0.0'/>")
+    np.save(tmp / "v.npy", np.random.default_rng(0).random((4, 4, 4)).astype(np.float32))
+    np.save(tmp / "v4.npy", np.ones((4, 4, 4, 2), np.float32))
+    (tmp / "tf.json").write_text(json.dumps({"field_range": [0, 1], "points": [{"x": 0, "tau": 0.5}]}))
+    (tmp / "bad_tf.json").write_text('{"field_range": [0, 1], "points": [{"x": 0, "tau": true}]}')
+    (tmp / "sub").mkdir()
+    (tmp / "file").write_text("x")
+    before = set(os.listdir(tmp))
+    argv = ["render", *source, "-o", str(tmp / output), "--spp", "1"]
+    if "--volume" in source:
+        argv += ["--width", "6", "--height", "6"]   # small unless an option below overrides them
+    for option in options:
+        argv += [option[0]] + [str(tmp / v) if option[0] == "--transfer-function" else v for v in option[1:]]
+    cwd = os.getcwd()
+    os.chdir(tmp)
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    finally:
+        os.chdir(cwd)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code in (0, 2), (argv, code, err)
+    new = set(os.listdir(tmp)) - before
+    if code == 2:
+        event("refused")
+        lines = err if "--debug" not in argv else err[-1:]
+        assert len(lines) == 1 and "error" in lines[0] and "Traceback" not in lines[0], (argv, err)
+        assert not new, (argv, new)
+    else:
+        event("rendered")
+        assert new == {output}, (argv, new)
+        image = read_image(tmp / output)
+        assert np.isfinite(image).all() and (image >= 0).all()
+    dr.flush_kernel_cache()
+    dr.flush_malloc_cache()
