@@ -16,6 +16,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import media as _media
+from . import terms as _terms
 
 CACHED_LIGHTS = ("DirectionalEmitter", "PointLight")
 
@@ -60,7 +61,7 @@ class LightCache:
             it = dr.zeros(mi.Interaction3f, n)
             it.p = p
             ds, _ = emitter.sample_direction(it, dr.full(mi.Point2f, 0.5, n), True)
-            maxt = dr.select(dr.isinf(ds.dist), dr.inf, ds.dist * (1 - 1e-4))
+            maxt = _terms.shadow_maxt(ds)
             sampler = mi.load_dict({"type": "independent"})
             sampler.seed(seed, n)
             idx = marcher.locate(p, ds.d)

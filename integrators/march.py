@@ -64,6 +64,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import media as _media
+from . import surfaces as _surfaces
 
 QUADRATURES = {"riemann": 1, "exact": 2, "linear": 2}   # rule -> global error order in h
 MAX_CROSSINGS = 64                                       # surfaces one ray may cross
@@ -125,12 +126,13 @@ def step_rule(quadrature, h, tau0, tau1, attenuate=True):
 
 class Context:
     """What a source term may use: the scene, the sampler, the AD mode, the
-    lanes' medium index (``idx``, 1-based, for nested marches) and,
+    lanes' medium index (``idx``, 1-based, for nested marches), ``first``
+    (lanes before the ray's one bounce: in-scattered light counts there) and,
     in derivative modes, the adjoint (``delta_g``) / tangent (``tangent_g``)."""
 
-    def __init__(self, scene, sampler, mode, idx, delta_g=None):
+    def __init__(self, scene, sampler, mode, idx, delta_g=None, first=True):
         self.scene, self.sampler, self.mode, self.idx = scene, sampler, mode, idx
-        self.delta_g, self.tangent_g = delta_g, None
+        self.delta_g, self.tangent_g, self.first = delta_g, None, mi.Bool(first)
 
 
 class Marcher:
@@ -138,14 +140,17 @@ class Marcher:
 
     end: ``"emitters"`` (camera rays: I0 from the emitters) or
     ``"transmittance"`` (shadow feelers: I0 = 1, 0 behind opaque surfaces).
+    lit: a ``surfaces.SurfaceLight`` (camera rays: opaque surfaces lit by one
+    emitter sample, the specular chain followed), or None (surfaces black).
     """
 
     def __init__(self, scene, source=None, attenuate=True, quadrature="exact", step_size=None,
-                 jitter=False, rr_threshold=1e-3, end="emitters"):
+                 jitter=False, rr_threshold=1e-3, end="emitters", lit=None):
         if quadrature not in QUADRATURES:
             raise ValueError("quadrature %r: must be one of %s" % (quadrature, ", ".join(QUADRATURES)))
         self.scene, self.source, self.attenuate = scene, source, attenuate
         self.quadrature, self.jitter, self.rr_threshold, self.end = quadrature, jitter, rr_threshold, end
+        self.lit = lit if end == "emitters" else None
         self.media = _media.scene_media(scene)
         self.lanes = _media.MediumLanes(self.media)
         self.steps = [step_size or default_step(scene, m) for m in self.media]
@@ -212,6 +217,8 @@ class Marcher:
         primal = mode == dr.ADMode.Primal
         n = dr.width(o)
         o, d = mi.Point3f(o), dr.detach(mi.Vector3f(d))
+        depth = mi.UInt32(0)      # bounces so far (volpath's depth; a rung has one)
+        pdf, p_bounce = mi.Float(0), mi.Point3f(o)   # the bounce's BSDF pdf (0: delta) and vertex
         maxt, idx, active = mi.Float(maxt), mi.UInt32(idx), mi.Bool(active)
         dL_in = mi.Spectrum(0) if delta_L is None else mi.Spectrum(delta_L)
         # opaque (evaluated) start values: loop state that starts as a literal
@@ -222,11 +229,12 @@ class Marcher:
         valid, crossings, tmin = mi.Bool(False), mi.UInt32(0), mi.Float(0)
         scene = self.scene
 
-        def outer_cond(o, tmin, maxt, idx, Tr, L, dL, active, valid, crossings, sampler):
+        def outer_cond(o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, active, valid, crossings, sampler):
             return active
 
-        def outer_body(o, tmin, maxt, idx, Tr, L, dL, active, valid, crossings, sampler):
-            ray = mi.Ray3f(o, d, maxt)
+        def outer_body(o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, active, valid, crossings, sampler):
+            ray = mi.Ray3f(o, d)
+            ray.maxt = maxt       # (Ray3f's third positional argument is the time, not maxt)
             si = scene.ray_intersect(ray, active)
             hit = active & si.is_valid()
             t_end = dr.select(hit, si.t, maxt)
@@ -235,42 +243,57 @@ class Marcher:
                 seg, t0, t1 = self.segment(idx, o, d, tmin, t_end, active & (idx > 0))
                 valid |= seg
                 Tr, L, dL, sampler = self.march_segment(mode, sampler, o, d, idx, t0, t1, seg,
-                                                        Tr, L, dL, dL_in)
-            # end of this stretch: a surface, or the end of the ray
+                                                        Tr, L, dL, dL_in, depth == 0)
+            # end of this stretch: a surface (I0 and where the ray goes on, see
+            # integrators.surfaces), or the end of the ray
+            bsdf = si.bsdf(ray)
             if self.end == "emitters":
-                emitter = si.emitter(scene, active)
-                I0 = dr.select(active, emitter.eval(si, active), 0)
+                I0 = _surfaces.emission(scene, si, depth, pdf, p_bounce, active)
+                if self.lit is not None:
+                    ctx = Context(scene, sampler, mode, idx, delta_g=dL_in * Tr)
+                    I0 += self.lit(ctx, si, bsdf, hit & (depth == 0))
+                    if ctx.tangent_g is not None:
+                        dL += Tr * ctx.tangent_g
             else:
                 I0 = dr.select(active & ~hit, 1.0, 0.0)
             L = (L + Tr * I0) if primal else (L - Tr * I0)
-            bsdf = si.bsdf(ray)
-            passes = hit & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null) & (crossings < MAX_CROSSINGS)
-            idx = dr.select(passes, self.lane_index(si.target_medium(d)), idx)
+            bounced = depth
+            passes, d_next, weight, depth, pdf_next = _surfaces.next_direction(sampler, si, bsdf, d, depth, hit,
+                                                                               self.lit is not None)
+            bounced = passes & (depth != bounced)
+            pdf = dr.select(bounced, pdf_next, pdf)
+            p_bounce = dr.select(bounced, si.p, p_bounce)
+            passes &= crossings < MAX_CROSSINGS
+            Tr = dr.select(passes, Tr * weight, Tr)
+            idx = dr.select(passes, self.lane_index(si.target_medium(d_next)), idx)
             # the next stretch starts at the exact crossing point (t = tmin < 0
             # before the offset origin that ray tracing needs), so no length is lost
-            o_next = si.spawn_ray(d).o
-            tmin = dr.select(passes, -dr.dot(o_next - si.p, d), tmin)
+            o_next = si.spawn_ray(d_next).o
+            turned = dr.any(d_next != d)
+            tmin = dr.select(passes, -dr.dot(o_next - si.p, d_next), tmin)
             o = dr.select(passes, o_next, o)
-            maxt = dr.select(passes, maxt - si.t, maxt)
+            maxt = dr.select(passes, dr.select(turned, dr.inf, maxt - si.t), maxt)
+            d = dr.select(passes, d_next, d)
             crossings += 1
             active = passes & dr.any(Tr > 0)
-            return o, tmin, maxt, idx, Tr, L, dL, active, valid, crossings, sampler
+            return o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, active, valid, crossings, sampler
 
-        state = dr.while_loop((o, tmin, maxt, idx, Tr, L, dL, active, valid, crossings, sampler),
+        state = dr.while_loop((o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, active, valid, crossings, sampler),
                               outer_cond, outer_body, label="dvr march (%s)" % mode.name)
-        _, _, _, _, Tr, L, dL, _, valid, _, _ = state
+        Tr, L, dL, valid = state[8], state[9], state[10], state[12]
         if primal:
             return L, valid
         return (dL if mode == dr.ADMode.Forward else dr.zeros(mi.Spectrum, n)), valid
 
-    def march_segment(self, mode, sampler, o, d, idx, t0, t1, active, Tr, L, dL, dL_in):
-        """March one medium segment [t0, t1] (per lane); returns (Tr, L, dL, sampler)."""
+    def march_segment(self, mode, sampler, o, d, idx, t0, t1, active, Tr, L, dL, dL_in, first=True):
+        """March one medium segment [t0, t1] (per lane); returns (Tr, L, dL, sampler).
+        first: lanes before the ray's bounce (``Context.first``)."""
         primal = mode == dr.ADMode.Primal
         linear = self.quadrature == "linear"
         h = self.per_medium(self.steps, idx)
         u = (1 - sampler.next_1d(active)) if self.jitter else mi.Float(1)
         wi = -d
-        ctx = Context(self.scene, sampler, dr.ADMode.Primal, idx)
+        ctx = Context(self.scene, sampler, dr.ADMode.Primal, idx, first=first)
         tau0 = dr.zeros(mi.Spectrum, dr.width(o))
         g0 = dr.zeros(mi.Spectrum, dr.width(o))
         if linear:   # value at the segment start, cached as the first step's start
@@ -288,13 +311,13 @@ class Marcher:
             if primal:
                 st, al, em = self.properties(idx, p1, active)
                 tau1 = st if self.attenuate else dr.zeros(mi.Spectrum, dr.width(st))
-                g1 = self.g(Context(self.scene, sampler, mode, idx), idx, p1, wi, st, al, em, active)
+                g1 = self.g(Context(self.scene, sampler, mode, idx, first=first), idx, p1, wi, st, al, em, active)
                 T, _, A, B = step_rule(self.quadrature, hs, tau0, tau1, self.attenuate)
                 c = hs * (A * g0 + B * g1)
                 L = L + dr.select(active, Tr * c, 0)
             else:
                 T, c, tau1, g1, dL = self.replay_step(mode, sampler, o, d, idx, t, b, hs, tau0, g0,
-                                                      Tr, L, dL, dL_in, active)
+                                                      Tr, L, dL, dL_in, active, first)
                 L = L - dr.select(active, Tr * c, 0)
             Tr = dr.select(active, Tr * T, Tr)
             if self.rr_threshold > 0:
@@ -323,7 +346,7 @@ class Marcher:
         return 0.5 * (a + b) if self.quadrature == "exact" else b
 
     def replay_step(self, mode, sampler, o, d, idx, a, b, hs, tau0_det, g0_det, Tr, L_rest, dL,
-                    dL_in, active):
+                    dL_in, active, first=True):
         """One step of the replay: send its contribution to dI/dθ, return the
         detached (T, c, tau1, g1) to continue the march exactly as the primal did."""
         linear = self.quadrature == "linear"
@@ -343,11 +366,11 @@ class Marcher:
             T, log_T, A, B = step_rule(self.quadrature, hs, tau0, tau1, self.attenuate)
             Ad, Bd = dr.detach(A), dr.detach(B)
             adj = dr.select(active, dL_in * Tr * hs, 0)
-            ctx1 = Context(self.scene, sampler, mode, idx, delta_g=adj * Bd)
+            ctx1 = Context(self.scene, sampler, mode, idx, delta_g=adj * Bd, first=first)
             g1 = self.g(ctx1, idx, p1, wi, st1, al1, em1, active)
             g0, ctx0 = g0_det, None
             if linear:
-                ctx0 = Context(self.scene, sampler.clone(), mode, idx, delta_g=adj * Ad)
+                ctx0 = Context(self.scene, sampler.clone(), mode, idx, delta_g=adj * Ad, first=first)
                 g0 = self.g(ctx0, idx, p0, wi, *start, active)
             c = hs * (A * g0 + B * g1)
             L_after = dr.detach(L_rest - Tr * dr.detach(c))

@@ -73,7 +73,7 @@ class SingleScatter:
         it.p = p_det
         with dr.suspend_grad():
             ds, L = scene.sample_emitter_direction(it, ctx.sampler.next_2d(active), False, active)
-        active = active & (ds.pdf > 0)
+        active = active & (ds.pdf > 0) & ctx.first   # no medium light after the ray's one bounce
         light = dr.select(active, albedo * sigma_t * phase_value(ctx, medium, p_det, wi, ds.d, active) * L, 0)
         g = emission_ * sigma_t
         if self.shadow is None and self.cache is None:
@@ -91,16 +91,29 @@ class SingleScatter:
             exact &= ~covered
         if self.shadow is None or (self.cache is not None and self.cache.covers_all):
             return T
-        maxt = dr.select(dr.isinf(ds.dist), dr.inf, ds.dist * (1 - 1e-4))
-        idx = ctx.idx
-        sm = self.shadow
-        replay = ctx.sampler.clone() if ctx.mode != dr.ADMode.Primal else None
-        with dr.suspend_grad():
-            Te, _ = sm.march(dr.ADMode.Primal, ctx.sampler, p, ds.d, maxt, idx, exact)
-            if ctx.mode == dr.ADMode.Backward:
-                sm.march(dr.ADMode.Backward, replay, p, ds.d, maxt, idx, exact,
-                         delta_L=ctx.delta_g * dr.detach(light), state_in=Te)
-            elif ctx.mode == dr.ADMode.Forward:
-                dT, _ = sm.march(dr.ADMode.Forward, replay, p, ds.d, maxt, idx, exact, state_in=Te)
-                ctx.tangent_g = dr.detach(light) * dT
+        maxt = shadow_maxt(ds)
+        Te = feeler(ctx, self.shadow, p, ds.d, maxt, ctx.idx, light, exact)
         return dr.select(exact, Te, T)
+
+
+def shadow_maxt(ds):
+    """Length of a shadow feeler toward the emitter sample ds: short of the light by Mitsuba's
+    relative ShadowEpsilon (as ``spawn_ray_to``; a tighter margin lets the ray hit the emitter's own
+    shape, whose intersection is only that precise), unbounded toward infinite emitters."""
+    return dr.select(dr.isinf(ds.dist), dr.inf, ds.dist * (1 - mi.math.ShadowEpsilon))
+
+
+def feeler(ctx, shadow, p, d, maxt, idx, light, active):
+    """T(p -> p + maxt·d) by the shadow marcher ``shadow`` from media ``idx``, for a term
+    ``light·T``: in backward mode its adjoint ctx.delta_g·light goes to the media, in
+    forward mode ctx.tangent_g becomes light·dT."""
+    replay = ctx.sampler.clone() if ctx.mode != dr.ADMode.Primal else None
+    with dr.suspend_grad():
+        T, _ = shadow.march(dr.ADMode.Primal, ctx.sampler, p, d, maxt, idx, active)
+        if ctx.mode == dr.ADMode.Backward:
+            shadow.march(dr.ADMode.Backward, replay, p, d, maxt, idx, active,
+                         delta_L=ctx.delta_g * dr.detach(light), state_in=T)
+        elif ctx.mode == dr.ADMode.Forward:
+            dT, _ = shadow.march(dr.ADMode.Forward, replay, p, d, maxt, idx, active, state_in=T)
+            ctx.tangent_g = dr.detach(light) * dT
+    return T

@@ -139,9 +139,10 @@ def test_several_media_along_a_ray():
 
 
 def test_opaque_surface_ends_the_ray_black():
-    """An opaque diffuse wall behind the medium: the ray ends there, black (no surface shading)."""
+    """surfaces=black: an opaque diffuse wall behind the medium ends the ray, black."""
     wall = {"wall": {"type": "rectangle", "to_world": T().translate([0, 0, -2]).scale(5)}}
-    img = render(box_scene(ladder("dvr_emission_absorption"), dvr(TAU, emission=0.4), extra_shapes=wall))
+    img = render(box_scene(ladder("dvr_emission_absorption", surfaces="black"), dvr(TAU, emission=0.4),
+                           extra_shapes=wall))
     np.testing.assert_allclose(img, ref.emission_absorption(0.0, 0.4, TAU, D), rtol=2e-5)
 
 
@@ -152,7 +153,10 @@ def passes(scene, k, spp, integrator=None):
 
 
 def welch_ok(a, b, alpha):
-    """Two-sided Welch t-test of equal means of samples a, b (per-pass image statistics)."""
+    """Two-sided Welch t-test of equal means of samples a, b (per-pass image statistics); two
+    noise-free samples (e.g. a tile of sky alone) must agree to 1e-5."""
+    if np.ptp(a) == 0 and np.ptp(b) == 0:
+        return bool(np.isclose(a[0], b[0], rtol=1e-5, atol=1e-7)), 0.0
     t, p = stats.ttest_ind(a, b, equal_var=False)
     return p > alpha, t
 
@@ -244,3 +248,115 @@ def test_mono_works_spectral_refuses(variant, expect):
         assert abs(float(out.split("VALUE")[1]) - math.exp(-1.4)) < 1e-5
     else:
         assert "spectral variants are not supported" in out
+
+
+# ------------------------------------------------------------------ surfaces (integrators.surfaces)
+def surface_scene(integrator, ball_bsdf, albedo, env=0.4):
+    """A homogeneous cube in front of a diffuse wall, a ball of ``ball_bsdf`` beside it, lit by a
+    spherical area lamp, a point light and (``env``) a constant sky."""
+    shapes = {"wall": {"type": "rectangle", "to_world": T().translate([0, 0, -2]).scale(4),
+                       "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.7, 0.5, 0.3]}}},
+              "ball": {"type": "sphere", "center": [1.3, -0.6, -0.8], "radius": 0.6, "bsdf": ball_bsdf},
+              "lamp": {"type": "sphere", "center": [2.0, 2.0, 0.5], "radius": 0.4,
+                       "emitter": {"type": "area", "radiance": 4.0}}}
+    light = {"type": "point", "position": [-1.5, 2.5, 1.5], "intensity": 3.0}
+    med = {"type": "homogeneous", "sigma_t": 1.2, "albedo": albedo}
+    return box_scene(integrator, med, res=8, view=2.4, origin=(0.2, 0.3, 4), env=env, light=light,
+                     extra_shapes=shapes)
+
+
+BALLS = {"diffuse": {"type": "diffuse"}, "plastic": {"type": "plastic"},
+         "thindielectric": {"type": "thindielectric"}, "dielectric": {"type": "dielectric"},
+         "conductor": {"type": "conductor"}}
+
+
+@pytest.mark.parametrize("ball", sorted(BALLS))
+def test_lit_surfaces_single_scatter_equals_volpath_depth2(ball):
+    """surfaces=lit: dvr_single_scatter (jittered, 8 passes x 16 spp) vs volpath max_depth=2 (8 x 128)
+    with an area lamp, a point light and a sky on a diffuse wall and a ball of each BSDF kind (smooth
+    dielectric/conductor/thin dielectric: the specular chain is followed, volpath's one bounce);
+    Welch t-test, alpha 1e-4 (mean), 1e-4/4 (tiles)."""
+    ours = surface_scene(ladder("dvr_single_scatter", jitter=True, step_size=0.05), BALLS[ball], 0.8)
+    theirs = surface_scene({"type": "volpath", "max_depth": 2}, BALLS[ball], 0.8)
+    assert_same_mean(passes(ours, 8, 16), passes(theirs, 8, 128))
+
+
+@pytest.mark.parametrize("surfaces,depth", [("lit", 2), ("black", 1)])
+def test_absorption_surfaces_equal_volpath(surfaces, depth):
+    """dvr_absorption with surfaces=lit is volpath max_depth=2 with albedo 0 (surfaces lit through a
+    medium that only absorbs); with surfaces=black it is volpath max_depth=1. Thin-dielectric ball
+    (null transmission 1 - R, reflection); 8 x 16 spp vs 8 x 128; Welch t-test, alpha 1e-4, tiles 1e-4/4."""
+    ball = BALLS["thindielectric"]
+    ours = surface_scene(ladder("dvr_absorption", surfaces=surfaces), ball, 0.8)
+    theirs = surface_scene({"type": "volpath", "max_depth": depth}, ball, 0.0)
+    assert_same_mean(passes(ours, 8, 16), passes(theirs, 8, 128))
+
+
+def test_lit_wall_differs_from_black():
+    """The lit wall is brighter than the black one, which shows only the sky and the lamp."""
+    lit = render(surface_scene(ladder("dvr_absorption"), BALLS["diffuse"], 0.0), spp=4)
+    black = render(surface_scene(ladder("dvr_absorption", surfaces="black"), BALLS["diffuse"], 0.0), spp=4)
+    assert lit.mean() > 1.5 * black.mean() > 0
+
+
+# ------------------------------------------------------------------ parameters
+def construct(name, **values):
+    """The plugin ``name`` built through its registration check from these properties."""
+    from integrators import ladder as _ladder, params
+    cls = {c.name: c for c in _ladder.INTEGRATORS}[name]
+    props = mi.Properties(name)
+    for k, v in values.items():
+        props[k] = v
+    return params.checked(cls, props)
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("step_size", 0.0, "'step_size': 0.0 must be a finite number > 0 (omit it"),
+    ("step_size", float("nan"), "'step_size': nan must be"),
+    ("step_size", float("inf"), "'step_size': inf must be"),
+    ("step_size", "abc", "'step_size': 'abc' must be"),
+    ("step_size", -0.1, "'step_size': -0.1 must be"),
+    ("rr_threshold", -1.0, "'rr_threshold': -1.0 must be a finite number >= 0 and <= 0.999"),
+    ("rr_threshold", float("nan"), "'rr_threshold': nan must be"),
+    ("cache_resolution", -4, "'cache_resolution': -4 must be an integer >= 0 and <= 256"),
+    ("cache_resolution", 100000, "256³ nodes take 201 MB per light"),
+    ("max_depth", -5, "'max_depth': -5 must be an integer >= -1"),
+    ("rr_depth", -3, "'rr_depth': -3 must be an integer > 0"),
+    ("max_steps", 0, "'max_steps': 0 must be an integer >= 1"),
+    ("surfaces", "shiny", "'surfaces': 'shiny' is not one of lit, black"),
+    ("shadow_mode", "soft", "'shadow_mode': 'soft' is not one of exact, cache"),
+    ("jitter", "abc", "'jitter': 'abc' must be a boolean"),
+    ("bogus", 1, "unknown or inapplicable parameter 'bogus'"),
+])
+def test_bad_parameters_refused_in_one_line(field, value, message):
+    from optical_models.errors import InputError
+    with pytest.raises(InputError) as e:
+        construct("dvr_single_scatter", **{field: value})
+    assert message in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_every_parameter_read_is_in_the_table():
+    """Each rung's docstring table lists exactly what it reads (a full set of values is accepted)."""
+    from integrators import ladder as _ladder, params
+    for cls in _ladder.INTEGRATORS:
+        names = [n for n, _, _ in params.parameter_table(cls)]
+        values = dict(step_size=0.1, quadrature="linear", jitter=True, rr_threshold=0.01, max_steps=10,
+                      surfaces="black", max_depth=2, rr_depth=3, shadows=False, shadow_mode="cache",
+                      cache_resolution=8)
+        construct(cls.name, **{k: values[k] for k in names})
+        assert len(names) == len(set(names)) and set(names) <= set(values), (cls.name, names)
+
+
+def test_tiny_step_refused_with_its_bound():
+    """step_size=1e-12 would march 3e12 steps per ray: refused before rendering, naming max_steps."""
+    from optical_models.errors import InputError
+    scene = box_scene(ladder("dvr_absorption", step_size=1e-12), dvr(TAU))
+    with pytest.raises(Exception) as e:
+        mi.render(scene)
+    chain = [e.value]
+    while chain[-1].__cause__ is not None:
+        chain.append(chain[-1].__cause__)
+    refusal = [c for c in chain if isinstance(c, InputError)]
+    assert refusal and "above max_steps=1000000 (raise max_steps" in str(refusal[0]), chain
+    img = render(box_scene(ladder("dvr_absorption", step_size=1e-3, max_steps=10 ** 4), dvr(TAU)))
+    np.testing.assert_allclose(img, ref.beer_lambert(I0, TAU, D), rtol=2e-5)

@@ -1,0 +1,127 @@
+"""Surfaces for the ray-march rungs: what I0 is where a ray ends, and where it goes on.
+
+Max's rungs integrate I = I0·T(0, D) + ∫ g·T along a ray; in a scene with
+surfaces I0 is what volpath sees with **one bounce** (``max_depth = 2``: one
+scattering vertex, at a surface or in a medium, lit by one emitter sample):
+
+    I0 = L_e(x, wi) + f(x, wi, wo)·cos·L_e(light)/pdf · T(x -> light)      (``lit``)
+    I0 = L_e(x, wi)                                                        (``black``)
+
+L_e is the surface's own emission (area emitters), the light is one sample of
+``scene.sample_emitter_direction`` (every emitter type), f·cos is
+``bsdf.eval`` (its smooth lobes), and T is the shadow feeler marched by the
+same core (``march.Marcher(end="transmittance")``): attenuated by the media,
+multiplied by ``eval_null_transmission`` at null-flagged boundaries (1 for a
+``null`` BSDF, 1 - R for ``thindielectric``) and 0 behind an opaque surface.
+The emitter sample alone (no MIS with BSDF sampling) is unbiased because the
+rungs never add an emitter that a smooth BSDF sample hits.
+
+Where the ray goes on (``next_direction``), as volpath counts depth:
+
+* a ``null`` BSDF (the media's bounding shapes) is passed straight through, as
+  before, and does not count as a bounce;
+* ``black`` and shadow feelers pass every null-flagged BSDF straight through
+  with weight ``eval_null_transmission`` (volpath ``max_depth = 1``: no
+  reflection is seen) and stop at every other surface;
+* ``lit`` **follows the specular chain** where the BSDF has delta or null lobes
+  (smooth dielectric, conductor, thin dielectric, plastic's coating): one
+  ``bsdf.sample`` picks the lobe and weights the rest of the ray by its
+  weight. A null lobe goes straight on; a delta lobe is the ray's one bounce
+  (depth 0 -> 1), after which only emission is gathered (emitters, the
+  medium's own C·tau) and no surface or medium light, exactly as volpath
+  max_depth = 2 does. Inside a medium behind a smooth dielectric the
+  single-scattering source therefore vanishes, as in volpath max_depth = 2;
+  the BSDF sample is random, so such scenes need spp like a Monte Carlo
+  estimate. Smooth lobes end the ray (their light is the emitter sample).
+"""
+import drjit as dr
+import mitsuba as mi
+
+from . import terms as _terms
+
+SURFACES = ("lit", "black")
+
+
+def _flags(bsdf, hit):
+    flags = dr.select(hit, bsdf.flags(), 0)
+    null = mi.has_flag(flags, mi.BSDFFlags.Null)
+    delta = mi.has_flag(flags, mi.BSDFFlags.Delta)
+    smooth = mi.has_flag(flags, mi.BSDFFlags.Smooth)
+    return null, delta, smooth
+
+
+def mis_weight(a, b):
+    """Power heuristic a²/(a² + b²), 0 where a = 0 (as volpath's)."""
+    a2 = a * a
+    return dr.select(a > 0, a2 / (a2 + b * b), 0)
+
+
+def next_direction(sampler, si, bsdf, d, depth, hit, follow):
+    """(passes, d_next, weight, depth_next, pdf) at a surface hit by rays along ``d``.
+
+    follow (``lit`` camera rays): one ``bsdf.sample``; a null lobe goes straight
+    on, any other lobe is the ray's one bounce (at depth 0 only), with ``pdf``
+    its BSDF pdf (0 for a delta lobe) for the MIS weight of the emitter it
+    reaches (``emission``). Otherwise only null-flagged BSDFs pass, straight,
+    weighted by ``eval_null_transmission``.
+    """
+    null, delta, smooth = _flags(bsdf, hit)
+    pure_null = hit & null & ~delta & ~smooth
+    weight = dr.ones(mi.Spectrum, dr.width(d))
+    pdf = dr.zeros(mi.Float, dr.width(d))
+    if not follow:
+        through = hit & null
+        weight = dr.select(through & ~pure_null, bsdf.eval_null_transmission(si, through & ~pure_null), weight)
+        return through, mi.Vector3f(d), weight, depth, pdf
+    chain = hit & ~pure_null & (null | (depth == 0))
+    bs, w = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(chain), sampler.next_2d(chain), chain)
+    chain &= (bs.pdf > 0) & dr.any(w > 0)
+    sampled_null = chain & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
+    bounce = chain & ~sampled_null & (depth == 0)
+    passes = pure_null | sampled_null | bounce
+    d_next = dr.select(bounce, si.to_world(bs.wo), d)
+    weight = dr.select(sampled_null | bounce, w, weight)
+    pdf = dr.select(bounce & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta), bs.pdf, 0)
+    return passes, mi.Vector3f(d_next), weight, dr.select(bounce, depth + 1, depth), pdf
+
+
+def emission(scene, si, depth, pdf, p_bounce, active):
+    """The radiance of the emitter the ray meets (the environment where it escapes): in full
+    before the bounce or after a delta lobe, MIS-weighted against the emitter sample after a
+    smooth lobe of pdf ``pdf`` at ``p_bounce``."""
+    emitter = si.emitter(scene, active)
+    L_e = emitter.eval(si, active)
+    smooth = active & (depth > 0) & (pdf > 0)
+    ref = dr.zeros(mi.Interaction3f, dr.width(pdf))
+    ref.p = p_bounce
+    ds = mi.DirectionSample3f(scene, si, ref)
+    emitter_pdf = scene.pdf_emitter_direction(ref, ds, smooth)
+    return dr.select(active, L_e * dr.select(smooth, mis_weight(pdf, emitter_pdf), 1), 0)
+
+
+class SurfaceLight:
+    """Direct illumination of opaque surfaces, f·cos·L_e/pdf·T·w_MIS (one emitter sample).
+
+    shadow: a ``march.Marcher`` with ``end="transmittance"``. Called as a
+    source is (``ctx.delta_g`` = adjoint of I0 in backward mode, the tangent of
+    T returned in ``ctx.tangent_g`` in forward mode), so gradients reach the
+    media along the shadow ray.
+    """
+
+    def __init__(self, shadow):
+        self.shadow = shadow
+
+    def __call__(self, ctx, si, bsdf, active):
+        _, _, smooth = _flags(bsdf, active)
+        active = mi.Bool(active) & smooth
+        with dr.suspend_grad():
+            ds, L_e = ctx.scene.sample_emitter_direction(si, ctx.sampler.next_2d(active), False, active)
+            active &= ds.pdf > 0
+            f, pdf = bsdf.eval_pdf(mi.BSDFContext(), si, si.to_local(ds.d), active)
+            light = dr.select(active, f * L_e * mis_weight(ds.pdf, dr.select(ds.delta, 0, pdf)), 0)
+            active &= dr.any(light > 0)
+            o = si.spawn_ray(ds.d).o
+            maxt = _terms.shadow_maxt(ds)
+            idx = self.shadow.lane_index(si.target_medium(ds.d))
+        T = _terms.feeler(ctx, self.shadow, o, ds.d, maxt, idx, light, active)
+        return dr.select(active, light * T, 0)
