@@ -241,7 +241,7 @@ def build_parser():
     r.add_argument("--dtype", help="raw volume dtype (uint8 int16 uint16 float16 float32)")
     r.add_argument("--spacing", type=float, nargs=3, metavar=("SX", "SY", "SZ"))
     r.add_argument("--max-voxels", type=count, default=None, metavar="N",
-                   help="values a volume file may hold (default 2^28)")
+                   help="values a volume file may hold (default 2^27)")
     _add_budgets(r)
     r.add_argument("-D", "--define", action="append", metavar="NAME=VALUE", help="scene parameter")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -4,7 +4,7 @@ Each ``read_*`` returns (data, spacing, origin, stored dtype name) with data
 indexed [z, y, x(, C)] and x fastest (conventions: ``volumes``). Budgets are
 checked from the header and the file's size before anything is allocated or
 read: at most ``max_voxels`` values (voxels times channels, default
-``MAX_VOXELS``, 1 GiB as float32) and files of at most ``BYTES_PER_VOXEL``
+``MAX_VOXELS``, 512 MiB as float32) and files of at most ``BYTES_PER_VOXEL``
 bytes per allowed value (ASCII NRRD included); compressed data are inflated
 only up to the size the header calls for. Only regular files are read (no
 directories, FIFOs or devices such as /dev/zero; a symlink loop is named).
@@ -40,9 +40,10 @@ _NRRD_TYPES = {
 _NRRD_DTYPE = {alias: name for name, aliases in _NRRD_TYPES.items() for alias in aliases}
 _TEXT = ("ascii", "text", "txt")   # NRRD's names of the text encoding
 VOL_HEADER = struct.Struct("<3sB5i6f")   # 'VOL', version 3, encoding, X, Y, Z, C, bbox min, max
-MAX_VOXELS = 2 ** 28          # values (voxels x channels) a file may hold: 1 GiB as float32
+MAX_VOXELS = 2 ** 27          # values (voxels x channels) a file may hold: 512 MiB as float32
 BYTES_PER_VOXEL = 16          # file-size budget per allowed value (float64 is 8, ASCII ~10)
 _HOW_TO_RAISE = "raise it with --max-voxels (max_voxels= in load_volume)"
+_ASCII_CHUNK = 1 << 24        # ASCII data are parsed in pieces of this many bytes (bounded memory)
 
 
 def error(name, field, value, problem):
@@ -223,6 +224,25 @@ def _skip_lines(name, blob, lines):
     return blob[pos:]
 
 
+def _parse_ascii(name, blob, dtype, count):
+    """Whitespace-separated numbers as ``dtype`` bytes, parsed in pieces (no list of every word)."""
+    out, n, pos = np.empty(count, dtype), 0, 0
+    while pos < len(blob):
+        end = min(pos + _ASCII_CHUNK, len(blob))
+        if end < len(blob):   # cut at the last whitespace of the piece
+            cut = max(blob.rfind(c, pos, end) for c in (b" ", b"\n", b"\t", b"\r"))
+            end = cut + 1 if cut > pos else end
+        words = blob[pos:end].split()
+        if n + len(words) > count:
+            raise error(name, "sizes", count, "values expected, but the ASCII data hold more")
+        try:
+            out[n:n + len(words)] = np.array(words, dtype=dtype)
+        except (ValueError, OverflowError) as e:
+            raise error(name, "encoding", "ascii", "data is not numbers (%s)" % e) from None
+        n, pos = n + len(words), end
+    return out[:n].tobytes()
+
+
 def _nrrd_data(name, path, header, offset, dtype, shape, max_voxels):
     """The data bytes of an NRRD file (attached or detached), decoded to ``dtype``."""
     line_skip = _skip_field(name, header, "line skip", "lineskip", 0)
@@ -241,10 +261,7 @@ def _nrrd_data(name, path, header, offset, dtype, shape, max_voxels):
     limit = nbytes + skip if skip >= 0 else BYTES_PER_VOXEL * max_voxels
     encoding = header["encoding"].lower()
     if encoding in _TEXT:
-        try:
-            return np.array(blob.split(), dtype=dtype).tobytes()
-        except ValueError as e:
-            raise error(name, "encoding", "ascii", "data is not numbers (%s)" % e) from None
+        return _parse_ascii(name, blob, dtype, int(np.prod(shape)))
     if encoding in ("gzip", "gz"):
         blob = gunzip(name, "encoding", blob, limit)
     elif encoding in ("bzip2", "bz2"):
