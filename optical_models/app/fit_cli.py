@@ -47,6 +47,10 @@ def add_fit_parser(subparsers):
                    help="with --volume: render it as given from an orbit of N views (+ the held-out one) "
                         "into --out as target_XX.exr and held_out.exr, and stop")
     f.add_argument("--size", type=count, default=64, help="image size of --render-targets views")
+    f.add_argument("--max-voxels", type=count, default=None, metavar="N",
+                   help="values the --volume file may hold (default 2^27)")
+    f.add_argument("--max-tf-points", type=count, default=None, metavar="N",
+                   help="transfer-function control points allowed (default 4096)")
     f.add_argument("-o", "--out", required=True, help="output folder")
     f.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_fit)
@@ -88,8 +92,9 @@ def _cli_scene(args):
         return scene, sensors[:n], sensors[n] if args.held_out else None, None, None
     from optical_models.physics.transfer import TransferFunction
     from optical_models.io.volumes import load_volume
-    vol = load_volume(args.volume)
-    tf = TransferFunction.from_json(args.transfer_function) if args.transfer_function else None
+    vol = load_volume(args.volume, max_voxels=args.max_voxels)
+    tf = (TransferFunction.from_json(args.transfer_function, args.max_tf_points) if args.transfer_function
+          else None)
     model = args.model or "dvr_emission_absorption"
     from optical_models.io.scenes import check_integrator
     check_integrator(model)
