@@ -63,33 +63,26 @@ the tangent of g through them in ``ctx.tangent_g``.
 import drjit as dr
 import mitsuba as mi
 
+from optical_models.physics import series
+from optical_models.physics.series import SMALL_X, horner
+
 from . import media as _media
 from . import surfaces as _surfaces
 
 QUADRATURES = {"riemann": 1, "exact": 2, "linear": 2}   # rule -> global error order in h
 MAX_CROSSINGS = 64                                       # surfaces one ray may cross
-SMALL_X = 0.25                                           # series below this optical depth
-
-
-def _horner(x, coeffs):
-    r = coeffs[-1]
-    for c in reversed(coeffs[:-1]):
-        r = dr.fma(r, x, c)
-    return r
 
 
 def phi1(x):
     """(1 - exp(-x)) / x, accurate and finite (with finite derivatives) for x >= 0."""
-    xs = dr.select(x < SMALL_X, SMALL_X, x)
-    series = _horner(x, [1, -1 / 2, 1 / 6, -1 / 24, 1 / 120, -1 / 720, 1 / 5040])
-    return dr.select(x < SMALL_X, series, (1 - dr.exp(-xs)) / xs)
+    return series.phi1(x, dr.select, dr.exp)
 
 
 def phi2(x):
     """(1 - exp(-x)·(1 + x)) / x², accurate and finite for x >= 0 (phi2(0) = 1/2)."""
     xs = dr.select(x < SMALL_X, SMALL_X, x)
-    series = _horner(x, [1 / 2, -1 / 3, 1 / 8, -1 / 30, 1 / 144, -1 / 840, 1 / 5760])
-    return dr.select(x < SMALL_X, series, (1 - dr.exp(-xs) * (1 + xs)) / (xs * xs))
+    terms = horner(x, [1 / 2, -1 / 3, 1 / 8, -1 / 30, 1 / 144, -1 / 840, 1 / 5760])
+    return dr.select(x < SMALL_X, terms, (1 - dr.exp(-xs) * (1 + xs)) / (xs * xs))
 
 
 def step_rule(quadrature, h, tau0, tau1, attenuate=True):

@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from optical_models.errors import InputError
+from optical_models.physics.series import horner
 
 # sin θ − θ cos θ = θ³ Σ_k BLINN_SERIES[k] θ^(2k) (Taylor), used where the closed
 # form cancels (small θ); the next term is below 6e-9 relative for θ < 1.
@@ -39,14 +40,6 @@ BLINN_SERIES = (1 / 3, -1 / 30, 1 / 840, -1 / 45360, 1 / 3991680)
 BLINN_CDF_SERIES = tuple(8 * c for c in (1 / 15, -4 / 315, 1 / 945, -8 / 155925, 2 / 1216215,
                                          -8 / 212837625))
 BLINN_NORM = 2 / (3 * math.pi ** 2)   # (8/3π)/(4π): paper's form normalised to 1
-
-
-def horner(x, coeffs):
-    """Σ_k coeffs[k]·x^k (works on numpy and Dr.Jit arrays alike)."""
-    result = coeffs[-1]
-    for c in reversed(coeffs[:-1]):
-        result = result * x + c
-    return result
 
 
 def blinn_numpy(cos_theta):

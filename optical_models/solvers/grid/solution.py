@@ -1,0 +1,114 @@
+"""A grid solve's result (``Solution``), the phase functions the solvers evaluate, and the
+convergence bookkeeping (``finish``) every solver ends with.
+"""
+import dataclasses
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from optical_models.errors import InputError
+
+from .medium import GridMedium
+
+
+def phase_eval(phase, cos):
+    """Phase function p(cos θ) normalised to 1 over the sphere; θ between propagation directions."""
+    if phase == "isotropic":
+        return jnp.full_like(cos, 1.0 / (4 * np.pi))
+    if phase == "blinn":
+        th = jnp.arccos(jnp.clip(cos, -1.0, 1.0))
+        return (8.0 / (3 * np.pi)) * (jnp.sin(th) - th * jnp.cos(th)) / (4 * np.pi)
+    if isinstance(phase, (tuple, list)) and len(phase) == 2 and phase[0] == "hg":
+        g = float(phase[1])
+        if not -1 < g < 1:
+            raise InputError("phase: HG g = %r is not in (-1, 1)" % (g,))
+        return (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * cos) ** 1.5)
+    raise InputError("phase: %r is not 'isotropic', ('hg', g) or 'blinn'" % (phase,))
+
+
+def legendre_moments(phase, lmax=3, n=128):
+    """g_l = 2π ∫ p(μ) P_l(μ) dμ, l = 0..lmax (g_0 = 1, g_1 the mean cosine), by Gauss-Legendre on phase_eval."""
+    if phase == "isotropic":
+        return np.eye(lmax + 1)[0]
+    if isinstance(phase, (tuple, list)) and phase[0] == "hg":
+        return float(phase[1]) ** np.arange(lmax + 1)
+    mu, w = np.polynomial.legendre.leggauss(n)
+    p = np.asarray(phase_eval(phase, jnp.asarray(mu, jnp.float32)), np.float64)
+    return np.array([2 * np.pi * np.sum(w * p * np.polynomial.legendre.Legendre.basis(l)(mu))
+                     for l in range(lmax + 1)])
+
+
+@dataclasses.dataclass
+class Solution:
+    """A grid solve: fields [z, y, x, C] (see the module docstring) and diagnostics."""
+    medium: GridMedium
+    emission: object
+    direct: object
+    scatter: object
+    method: str
+    iterations: object = 0
+    residual: object = 0.0
+    converged: object = True
+    solve_time: float = 0.0
+    info: dict = dataclasses.field(default_factory=dict)
+    radiance: object = None            # ordinates: [K, z, y, x, C] collided + sky radiance
+    directions: object = None          # ordinates: [K, 3]
+    weights: object = None             # ordinates: [K]
+    phase: object = "isotropic"
+    direct_components: list = None
+    sky: object = 0.0                  # a·tau·phi_sky/4π (see the module docstring)
+    flux_ms: object = None             # ordinates: Σ_k w_k Ω_k psi_k, net flux of the collided
+                                       # radiance, [3 (x, y, z), z, y, x, C]
+
+    @property
+    def g(self):
+        """Isotropic source E_C + S of eq16 (radiance per unit length)."""
+        return self.emission + self.scatter
+
+    def source(self, omega):
+        """g(X, ω) = E_C + S(X, ω) for light propagating along ``omega`` (unit 3-vector), [z, y, x, C]."""
+        if self.radiance is None or self.phase == "isotropic":
+            return self.g
+        w = jnp.asarray(omega, jnp.float32)
+        w = w / jnp.linalg.norm(w)
+        m = self.medium
+        scat = m.albedo * m.sigma_t
+        p = phase_eval(self.phase, jnp.asarray(self.directions) @ w)           # [K]
+        p = p / jnp.sum(jnp.asarray(self.weights) * p)
+        total = jnp.einsum("k,kzyxc->zyxc", jnp.asarray(self.weights) * p, self.radiance)
+        for dirs, phi in self.direct_components or []:
+            cos = (dirs @ w) if dirs.ndim == 1 else jnp.sum(dirs * w, -1)
+            pc = phase_eval(self.phase, cos)
+            total = total + (jnp.reshape(pc, (-1, 1)) * phi).reshape(m.shape + (m.channels,))
+        return self.emission + scat * total
+
+    def summary(self):
+        return ("%s: %s iterations, residual %.3g, converged %s, %.3f s"
+                % (self.method, self.iterations, float(self.residual), bool(self.converged), self.solve_time))
+
+
+def concrete(x):
+    return not isinstance(x, jax.core.Tracer)
+
+
+def finish(sol, t0, max_iter, hint="raise max_iter or use method='gmres'"):
+    """Time the solve and warn (never silently) on non-convergence when values are concrete.
+
+    ``hint``: the advice the warning gives (the default is zonal's: fixed point -> GMRES).
+    """
+    if concrete(sol.scatter):
+        jax.block_until_ready(sol.scatter)
+        sol.solve_time = time.perf_counter() - t0
+        sol.iterations = int(np.max(np.asarray(sol.iterations)))
+        sol.residual = float(np.max(np.asarray(sol.residual)))
+        sol.converged = bool(np.all(np.asarray(sol.converged)))
+        if not np.all(np.isfinite(np.asarray(sol.scatter))):
+            raise FloatingPointError("%s: non-finite values in the solution" % sol.method)
+        if not sol.converged:
+            warnings.warn("%s did not converge (%d iterations, at most %d; relative residual %.3g); "
+                          "%s" % (sol.method, sol.iterations, max_iter, sol.residual, hint),
+                          RuntimeWarning, stacklevel=3)
+    return sol
