@@ -13,14 +13,12 @@ render's noise at ``--spp`` is reported beside it.) Prints a table and writes
 benchmarks/results/auto.json.
 """
 import argparse
-import json
-import pathlib
 
 import numpy as np
 
+from benchmarks.common import write_results
 from optical_models.app import bench_scenes
 from optical_models.app.bench import bench_metadata
-from optical_models.io.files import atomic_write_text
 
 
 def main(argv=None):
@@ -54,8 +52,7 @@ def main(argv=None):
             name, choice.model, realised, args.spp, render_noise, choice))
     out = dict(bench_metadata(args.size, False), tolerance=args.tolerance, spp=args.spp, ref_spp=args.ref_spp,
                rows=rows)
-    path = pathlib.Path(__file__).resolve().parent / "results" / "auto.json"
-    atomic_write_text(path, json.dumps(out, indent=2))
+    path = write_results("auto", out, indent=2)
     print("wrote", path)
 
 

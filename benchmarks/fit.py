@@ -15,14 +15,12 @@ Wall times include JAX tracing and Dr.Jit kernel compilation of the first step
 (``first_step_s`` reports it separately). Writes benchmarks/results/fit.json and
 benchmarks/charts/fit.png.
 """
-import datetime
-import json
 import pathlib
-import platform
-import subprocess
 import time
 
 import numpy as np
+
+from benchmarks.common import save_chart, subplots, write_results
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -265,26 +263,17 @@ def report(rows, total_s):
             r["problem"][:46], r["model"][:28], held,
             "%.3f" % r["rel_volume_error"] if "rel_volume_error" in r else "-",
             "%.4f" % r["max_rel_control_error"] if "max_rel_control_error" in r else "-", r["wall_s"]))
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    out = {"machine": "%s, %s, %s cores" % (platform.node(), platform.processor() or platform.machine(),
-                                            __import__("os").cpu_count()),
-           "date": datetime.datetime.now().isoformat(timespec="seconds"), "git_commit": commit,
-           "note": "wall times include JAX tracing and Dr.Jit compilation of the first step "
-                   "(first_step_s); 2 shared CPU cores, llvm_ad_rgb",
-           "total_s": total_s, "rows": rows}
-    (ROOT / "benchmarks" / "results").mkdir(parents=True, exist_ok=True)
-    (ROOT / "benchmarks" / "results" / "fit.json").write_text(json.dumps(out, indent=1))
+    write_results("fit", {"note": "wall times include JAX tracing and Dr.Jit compilation of the first step "
+                                  "(first_step_s); 2 shared CPU cores, llvm_ad_rgb",
+                          "total_s": total_s, "rows": rows})
     chart(rows)
 
 
 def chart(rows):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     labels = ["%s\n%s" % (r["problem"].split(",")[0][:24], r["model"][:24]) for r in rows]
     held = [r.get("held_out_psnr_volpath_db", r.get("held_out_psnr_db", 0)) for r in rows]
     wall = [r["wall_s"] for r in rows]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.5))
+    fig, (a, b) = subplots(1, 2, figsize=(13, 4.5))
     a.barh(labels, held, color="tab:blue")
     a.set_xlabel("held-out view PSNR (dB)")
     b.barh(labels, wall, color="tab:orange")
@@ -295,8 +284,7 @@ def chart(rows):
     b.set_yticklabels([])
     fig.suptitle("optical-models fit: inverse rendering with optimistix")
     fig.tight_layout()
-    (ROOT / "benchmarks" / "charts").mkdir(parents=True, exist_ok=True)
-    fig.savefig(ROOT / "benchmarks" / "charts" / "fit.png", dpi=110)
+    save_chart(fig, "fit")
 
 
 if __name__ == "__main__":

@@ -32,17 +32,14 @@ Run:  python -m benchmarks.grid_slab [--cases thin,thick,mcml] [--sensitivity]
 Writes benchmarks/results/grid_slab.json and benchmarks/charts/grid_slab.png.
 """
 import argparse
-import json
-import pathlib
 import time
 import warnings
 
 import numpy as np
 
+from benchmarks.common import panel_row, save_chart, write_results
 from optical_models.app import bench
-from optical_models.io.files import atomic_write_text
 
-HERE = pathlib.Path(__file__).resolve().parent
 LATERAL = 3
 CASES = {
     "thin": dict(tau0=1 / 32, albedo=0.2, g=0.0, mu0=0.1, width=40.0, nz=(4, 16), step=0.0),
@@ -187,15 +184,9 @@ def _fmt(p):
                                                             p["cold_s"], it)
 
 
-def chart(result, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from optical_models.io.imageio import save_figure
-    names = list(result["cases"])
-    fig, axes = plt.subplots(1, len(names), figsize=(5.2 * len(names), 4.6))
-    for ax, name in zip(np.atleast_1d(axes), names):
-        r = result["cases"][name]
+def chart(result):
+    fig, panels = panel_row(result["cases"], 5.2, 4.6)
+    for ax, name, r in panels:
         for s in r["series"]:
             pts = s["points"]
             ax.loglog([q["nz"] for q in pts], [max(q["max_abs_rel_err"], 1e-5) for q in pts],
@@ -213,7 +204,7 @@ def chart(result, path):
     fig.suptitle("grid solvers vs published slab values  (%s, %s, %s)"
                  % (result["date"], result["git_commit"][:12], result["machine"][:40]), fontsize=8)
     fig.tight_layout()
-    save_figure(fig, path, dpi=110)
+    save_chart(fig, "grid_slab")
 
 
 def print_table(result, log=print):
@@ -253,8 +244,8 @@ def main(argv=None):
     if a.sensitivity:
         result["sensitivity"] = run_sensitivity(print)
     result["total_s"] = time.perf_counter() - t0
-    atomic_write_text(HERE / "results" / "grid_slab.json", json.dumps(result, indent=1))
-    chart(result, HERE / "charts" / "grid_slab.png")
+    write_results("grid_slab", result)
+    chart(result)
     print_table(result)
     print("total %.0f s" % result["total_s"])
 

@@ -24,17 +24,14 @@ Run:  python -m benchmarks.grid_solvers [--spp-ref N] [--spp N] [--size N]
 Writes benchmarks/results/grid_solvers.json and benchmarks/charts/grid_solvers.png.
 """
 import argparse
-import json
-import pathlib
 import time
 import warnings
 
 import numpy as np
 
+from benchmarks.common import panel_row, save_chart, write_results
 from optical_models.app import bench, bench_scenes as scenes
-from optical_models.io.files import atomic_write_text
 
-HERE = pathlib.Path(__file__).resolve().parent
 SMOKE_TAU = 4.0
 ALBEDO = 0.9
 SUN = {"type": "directional", "direction": [0.3, -1.0, -0.4], "irradiance": {"type": "rgb", "value": [2.0] * 3}}
@@ -143,15 +140,9 @@ def run_scene(name, scene, spp_ref, spp, log):
     return out
 
 
-def chart(result, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from optical_models.io.imageio import save_figure
-    names = list(result["scenes"])
-    fig, axes = plt.subplots(1, len(names), figsize=(6 * len(names), 4.8))
-    for ax, name in zip(np.atleast_1d(axes), names):
-        r = result["scenes"][name]
+def chart(result):
+    fig, panels = panel_row(result["scenes"], 6, 4.8)
+    for ax, name, r in panels:
         for s in r["series"]:
             pts = [q for q in s["points"] if q["rel_l2"] > 0]
             if not pts:
@@ -173,7 +164,7 @@ def chart(result, path):
     fig.suptitle("grid solvers: error vs solve time  (%s, %s)" % (result["date"], result["machine"][:50]),
                  fontsize=8)
     fig.tight_layout()
-    save_figure(fig, path, dpi=110)
+    save_chart(fig, "grid_solvers")
 
 
 def print_table(result, log=print):
@@ -209,8 +200,8 @@ def main(argv=None):
     result = dict(meta, scenes={})
     for name in a.scenes.split(","):
         result["scenes"][name] = run_scene(name, builders[name](a.size), a.spp_ref, a.spp, print)
-    atomic_write_text(HERE / "results" / "grid_solvers.json", json.dumps(result, indent=1))
-    chart(result, HERE / "charts" / "grid_solvers.png")
+    write_results("grid_solvers", result)
+    chart(result)
     print_table(result)
 
 

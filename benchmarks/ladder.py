@@ -46,15 +46,12 @@ benchmarks/results/ladder.json and benchmarks/charts/ladder.png (another
 ``--size``, a quick check of the script: /tmp/ladder_N/ instead).
 """
 import argparse
-import datetime
-import json
-import os
 import pathlib
-import platform
-import subprocess
 import time
 
 import numpy as np
+
+from benchmarks.common import HERE, save_chart, subplots, write_results
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -300,11 +297,8 @@ def memory():
     return {str(n): adjoint_peak_rss(n) for n in (64, 1024)}
 
 
-def chart(rows, equal, refs, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
+def chart(rows, equal, refs, out_dir):
+    fig, axes = subplots(2, 2, figsize=(12, 9))
     for col, vol in enumerate(("neghip", "smoke")):
         for ax, key, vp_name, ref_key in ((axes[0, col], "absorption_vs_volpath1", "volpath max_depth=1", "absorption"),
                                           (axes[1, col], "single_scatter_vs_volpath2", "volpath max_depth=2",
@@ -330,7 +324,7 @@ def chart(rows, equal, refs, path):
             ax.set_ylabel("RMSE vs reference (its noise subtracted)")
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_chart(fig, "ladder", out_dir, dpi=100)
 
 
 def print_table(rows, equal, refs, t128, mem):
@@ -369,7 +363,6 @@ def main():
     SIZE = parser.parse_args().size
     import optical_models as om
     om.use()
-    import mitsuba as mi
     t0 = time.time()
     sc = scenes()
     rows, equal, refs = [], {}, {}
@@ -380,11 +373,7 @@ def main():
         print("%s done at %.0f s" % (name, time.time() - t0), flush=True)
     t128 = target_128()
     mem = memory()
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    result = {"machine": "%s, %s, %d cores" % (platform.node(), platform.processor() or platform.machine(),
-                                                os.cpu_count()),
-              "date": datetime.datetime.now().isoformat(timespec="seconds"), "git_commit": commit,
-              "variant": mi.variant(), "image": [SIZE, SIZE],
+    result = {"image": [SIZE, SIZE],
               "timing": "warm: a first render with another instance of the same configuration (tracing + "
                         "kernel compilation) is excluded; the timed render uses a fresh instance, so the "
                         "light cache's sweep and tracing are included, as is dr.sync_thread. The 2 cores "
@@ -394,12 +383,9 @@ def main():
               "references": refs, "rows": rows, "equal_error": equal,
               "emission_absorption_128cubed_warm_s": t128, "target_128cubed_s": 0.5,
               "adjoint_peak_rss_mib_by_steps": mem, "total_benchmark_s": time.time() - t0}
-    out = ROOT / "benchmarks" if SIZE == 256 else pathlib.Path("/tmp/ladder_%d" % SIZE)
-    (out / "results").mkdir(parents=True, exist_ok=True)
-    (out / "charts").mkdir(parents=True, exist_ok=True)
-    with open(out / "results" / "ladder.json", "w") as f:
-        json.dump(result, f, indent=1)
-    chart(rows, equal, refs, out / "charts" / "ladder.png")
+    out = HERE if SIZE == 256 else pathlib.Path("/tmp/ladder_%d" % SIZE)
+    write_results("ladder", result, out)
+    chart(rows, equal, refs, out)
     print_table(rows, equal, refs, t128, mem)
     print("total %.0f s" % (time.time() - t0))
 

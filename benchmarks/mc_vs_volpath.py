@@ -9,16 +9,13 @@ compilation is excluded) wall times of mi.render + dr.eval. Equal-time RMSE rati
 integrator c = median(RMSE·sqrt(t)) (Monte Carlo error ~ t^-1/2); ratio = c_ours/c_volpath,
 reported with the measured points. Run:  .venv/bin/python -m benchmarks.mc_vs_volpath
 """
-import datetime
-import json
 import os
 import pathlib
-import platform
-import subprocess
-import sys
 import time
 
 import numpy as np
+
+from benchmarks.common import save_chart, subplots, write_results
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -74,16 +71,11 @@ def _render(mi, dr, scene, integ, spp, seed):
 
 
 def main():
-    sys.path.insert(0, str(ROOT))
     import drjit as dr
     import mitsuba as mi
     import optical_models as om
     om.use()
-    results = {"machine": platform.platform() + " / " + platform.processor(), "cpus": os.cpu_count(),
-               "date": datetime.datetime.now().isoformat(timespec="seconds"),
-               "git_commit": subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
-                                            text=True).stdout.strip(),
-               "variant": mi.variant(), "size": SIZE, "ref_spp": REF_SPP,
+    results = {"size": SIZE, "ref_spp": REF_SPP,
                "timing": "warm wall time of mi.render + dr.eval; JIT compile excluded (each spp rendered once first)",
                "scenes": {}}
     for name, scene in scenes(mi).items():
@@ -108,12 +100,8 @@ def main():
     print("\n%-10s %s" % ("scene", "equal-time RMSE ratio ours/volpath"))
     for name, e in results["scenes"].items():
         print("%-10s %.3f" % (name, e["equal_time_rmse_ratio_ours_over_volpath"]))
-    out = ROOT / "benchmarks" / "results" / "mc_vs_volpath.json"
-    out.write_text(json.dumps(results, indent=2))
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(results["scenes"]), figsize=(10, 4))
+    out = write_results("mc_vs_volpath", results, indent=2)
+    fig, axes = subplots(1, len(results["scenes"]), figsize=(10, 4))
     for ax, (name, e) in zip(np.atleast_1d(axes), results["scenes"].items()):
         for n in INTEGRATORS:
             ax.loglog([p["time_s"] for p in e[n]], [p["rmse"] for p in e[n]], "o-", label=n)
@@ -122,7 +110,7 @@ def main():
         ax.set_ylabel("RMSE vs reference")
         ax.legend()
     fig.tight_layout()
-    fig.savefig(ROOT / "benchmarks" / "charts" / "mc_vs_volpath.png", dpi=120)
+    save_chart(fig, "mc_vs_volpath", dpi=120)
     print("wrote", out)
 
 
