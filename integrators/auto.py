@@ -23,13 +23,17 @@ The probe costs a few percent of a full render; the choice and the estimates
 are kept in a ``Choice`` for logging.
 """
 import contextlib
+import math
 from dataclasses import dataclass, field
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from optical_models.errors import InputError
+
 from .media import optical_properties
+from .params import register_integrator
 
 
 RUNGS = (("dvr_emission_absorption", {}), ("dvr_single_scatter", {"shadows": True}))
@@ -116,14 +120,58 @@ def choose(scene, tolerance=0.01, probe_size=32, probe_spp=64, seed=0, rung_para
     return Choice(FULL[0], dict(FULL[1]), "no cheaper rung within tolerance %.2g" % tolerance, estimates)
 
 
+def _checked(props, field, default, integer=False):
+    """A parameter of dvr_auto: a finite number > 0 (an integer >= 1 if ``integer``), else one InputError line."""
+    value = props.get(field, default)
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not number or not math.isfinite(value) or value <= 0 or (integer and value != int(value)):
+        raise InputError("integrator dvr_auto: field '%s': %r must be %s" % (
+            field, value, "a whole number >= 1" if integer else "a finite number > 0"))
+    return int(value) if integer else float(value)
+
+
 class AutoIntegrator(mi.ad.integrators.common.ADIntegrator):
+    r"""The cheapest adequate rung of Max's ladder (``dvr_auto``)
+
+    .. pluginparameters::
+
+     * - tolerance
+       - |float|
+       - Largest predicted relative L2 error ||x - y|| / ||y|| against full multiple scattering
+         y (eq15) a cheaper rung may have, > 0 (Default: 0.01)
+     * - probe_size
+       - |int|
+       - Long side, in pixels, of the probe renders that predict each rung's error, >= 1
+         (Default: 32)
+     * - probe_spp
+       - |int|
+       - Samples per pixel of each probe render, >= 1 (Default: 64)
+     * - max_depth
+       - |int|
+       - Read by Mitsuba's base class (>= -1) and not used: the chosen rung has its own
+     * - rr_depth
+       - |int|
+       - Read by Mitsuba's base class (> 0) and not used
+
+    Renders with (forward and adjoint too) whichever of ``dvr_emission_absorption``
+    (eq. 3-5), ``dvr_single_scatter`` with shadows (eq. 12-14) and ``dvr_multiple_mc``
+    (eq. 15) is the first whose error against eq. 15 is predicted within ``tolerance``.
+    No emitters or albedo 0 make emission + absorption exact without a probe; otherwise
+    two pairs of independent ``dvr_multiple_mc`` probes (unbounded and max_depth 2, same
+    seeds) give unbiased estimates of the squared errors ``<m1 - x, m2 - x> / <m1, m2>``
+    (the module docstring derives them). The choice is made once per scene and logged.
+
+    **Where it fails:** the prediction is statistical (probe noise at ``probe_spp``) and
+    made at ``probe_size``, so an error concentrated in a few pixels of the full image
+    can be missed; the rungs' own quadrature error is not part of it (their step size
+    controls it). A scene changed after the first render keeps its first choice.
+    """
+
     def __init__(self, props):
         super().__init__(props)
-        self.tolerance = props.get("tolerance", 0.01)
-        self.probe_size = props.get("probe_size", 32)
-        self.probe_spp = props.get("probe_spp", 64)
-        if not self.tolerance > 0:
-            raise ValueError("dvr_auto: 'tolerance' must be > 0 (got %r)" % self.tolerance)
+        self.tolerance = _checked(props, "tolerance", 0.01)
+        self.probe_size = _checked(props, "probe_size", 32, integer=True)
+        self.probe_spp = _checked(props, "probe_spp", 64, integer=True)
         self.last_choice = None
         self._cache = (None, None)
 
@@ -151,4 +199,4 @@ class AutoIntegrator(mi.ad.integrators.common.ADIntegrator):
 
 
 def register():
-    mi.register_integrator("dvr_auto", lambda props: AutoIntegrator(props))
+    register_integrator("dvr_auto", AutoIntegrator)

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from integrators.auto import choose
+from optical_models.errors import InputError
+from optical_models.io.scenes import make_integrator
 
 T = mi.ScalarTransform4f
 
@@ -57,3 +59,21 @@ def test_plugin_renders_and_logs_its_choice():
     image = np.array(mi.render(scene, spp=2))
     assert np.isfinite(image).all() and image.mean() > 0
     assert scene.integrator().last_choice.model == "dvr_emission_absorption"
+
+
+@pytest.mark.parametrize("field,value,why", [("tolerance", -1.0, "a finite number > 0"),
+                                             ("tolerance", float("nan"), "a finite number > 0"),
+                                             ("tolerance", 0.0, "a finite number > 0"),
+                                             ("probe_size", 0, "a whole number >= 1"),
+                                             ("probe_spp", 2.5, "a whole number >= 1")])
+def test_bad_parameters_refused_in_one_line(field, value, why):
+    """Issue #16: tolerance -1/NaN and probe_size 0 are refused at construction, naming the value."""
+    with pytest.raises(InputError) as e:
+        make_integrator("dvr_auto", {field: value})
+    msg = str(e.value)
+    assert "\n" not in msg and "field '%s': %r must be %s" % (field, value, why) in msg, msg
+
+
+def test_unknown_parameter_refused():
+    with pytest.raises(InputError, match="unknown or inapplicable parameter 'probe_sz'.*tolerance, probe_size"):
+        make_integrator("dvr_auto", {"probe_sz": 3})
