@@ -3,9 +3,9 @@
 The multiply scattered radiance L_ms is a JAX function of the medium (block average, solve,
 extraction) joined to the render with dr.wrap; mi.render's adjoint (render_backward) and forward
 mode (render_forward) must both match central differences of the same deterministic render
-(test_ladder_gradients.check_gradient: Σ w·image, 8x8, 1 spp, same seed; |AD - FD| <=
+(helpers.check_gradient: Σ w·image, 8x8, 1 spp, same seed; |AD - FD| <=
 2e-2·|FD| + 2e-3 on the largest entries; forward vs adjoint to 1e-3). The medium is the random
-4³ dvr grid of test_ladder_gradients with extinction x3 (optical depth ~5 across), albedo 0.2-0.9,
+4³ dvr grid of helpers.random_medium with extinction x3 (optical depth ~5 across), albedo 0.2-0.9,
 solved at resolution 4; measured: AD within 2e-4 of FD for all three solvers. With L_ms held
 constant the same check is 24-43% off (test_detached_solve_fails_the_check), so it can fail.
 """
