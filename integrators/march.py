@@ -258,7 +258,9 @@ class Marcher:
             p_bounce = dr.select(bounced, si.p, p_bounce)
             passes &= crossings < MAX_CROSSINGS
             Tr = dr.select(passes, Tr * weight, Tr)
-            idx = dr.select(passes, self.lane_index(si.target_medium(d_next)), idx)
+            # only a medium transition changes the medium (as in volpath: a shape without media
+            # inside a medium leaves the ray in it)
+            idx = dr.select(passes & si.is_medium_transition(), self.lane_index(si.target_medium(d_next)), idx)
             # the next stretch starts at the exact crossing point (t = tmin < 0
             # before the offset origin that ray tracing needs), so no length is lost
             o_next = si.spawn_ray(d_next).o

@@ -40,12 +40,18 @@ import mitsuba as mi
 from . import terms as _terms
 
 SURFACES = ("lit", "black")
+# Mitsuba's BSDFFlags.Delta includes Null: the delta lobes proper
+DELTA_LOBES = int(mi.BSDFFlags.DeltaReflection) | int(mi.BSDFFlags.DeltaTransmission)
+
+
+def has_delta_lobe(flags):
+    return mi.has_flag(flags, mi.BSDFFlags.DeltaReflection) | mi.has_flag(flags, mi.BSDFFlags.DeltaTransmission)
 
 
 def _flags(bsdf, hit):
     flags = dr.select(hit, bsdf.flags(), 0)
     null = mi.has_flag(flags, mi.BSDFFlags.Null)
-    delta = mi.has_flag(flags, mi.BSDFFlags.Delta)
+    delta = has_delta_lobe(flags)
     smooth = mi.has_flag(flags, mi.BSDFFlags.Smooth)
     return null, delta, smooth
 
@@ -81,7 +87,7 @@ def next_direction(sampler, si, bsdf, d, depth, hit, follow):
     passes = pure_null | sampled_null | bounce
     d_next = dr.select(bounce, si.to_world(bs.wo), d)
     weight = dr.select(sampled_null | bounce, w, weight)
-    pdf = dr.select(bounce & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta), bs.pdf, 0)
+    pdf = dr.select(bounce & ~has_delta_lobe(bs.sampled_type), bs.pdf, 0)
     return passes, mi.Vector3f(d_next), weight, dr.select(bounce, depth + 1, depth), pdf
 
 
@@ -122,6 +128,6 @@ class SurfaceLight:
             active &= dr.any(light > 0)
             o = si.spawn_ray(ds.d).o
             maxt = _terms.shadow_maxt(ds)
-            idx = self.shadow.lane_index(si.target_medium(ds.d))
+            idx = dr.select(si.is_medium_transition(), self.shadow.lane_index(si.target_medium(ds.d)), ctx.idx)
         T = _terms.feeler(ctx, self.shadow, o, ds.d, maxt, idx, light, active)
         return dr.select(active, light * T, 0)
