@@ -23,9 +23,9 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q tests
 
-# The property-based suite of tests/test_fuzz.py with 500 examples per property (make test runs 25).
+# The property-based suite of tests/test_fuzz.py with 1000 examples per property (make test runs 25; 2000 ran in 4 min here).
 fuzz: setup
-	OPTICAL_MODELS_FUZZ_EXAMPLES=500 $(PY) -m pytest -q tests/test_fuzz.py
+	OPTICAL_MODELS_FUZZ_EXAMPLES=1000 $(PY) -m pytest -q tests/test_fuzz.py
 
 bench: setup
 	$(PY) -m benchmarks.ladder

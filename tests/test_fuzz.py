@@ -7,7 +7,7 @@ or refused with an ``InputError`` of one line naming the file (exit 2 with one s
 the CLI), nothing written; never another exception, a hang or a large allocation.
 
 Examples are derandomized (a fixed seed: the same inputs on every run) and bounded:
-OPTICAL_MODELS_FUZZ_EXAMPLES per property (default 25; ``make fuzz`` runs 500).
+OPTICAL_MODELS_FUZZ_EXAMPLES per property (default 25, ~15 s; ``make fuzz`` runs 1000).
 """
 import gzip
 import io
