@@ -87,3 +87,25 @@ def test_render_reference_reads_back(tmp_path):
     np.testing.assert_allclose(ref, mean, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(ref_var, var, rtol=1e-5, atol=1e-7)
     assert np.all(var >= 0) and var.mean() > 0
+
+
+# ---- dvr_multiple_mc on the 12 scenes ----
+# The rule is a z-test of the mean against the reference's per-sample variance, so heavy-tailed scenes
+# (rare bright paths: light reflected by a thin dielectric after a medium scattering) fail it at low spp
+# even for the integrator the reference was rendered with. Measured with Mitsuba's volpath (seeds 1-4):
+# homo_area_light passes 0/4 at 64 spp, 1/3 at 32; homo_obj_inside_medium 1/4 at 64. Those two are
+# tested at 256 spp (volpath: 11/12 pass at 256, README), the others at 32.
+SUITE_SPP = {"homo_area_light": 256, "homo_obj_inside_medium": 256}
+DEFAULT_SPP = 32
+
+
+@pytest.mark.parametrize("name", suite.scene_names())
+def test_multiple_mc_passes_mitsuba_scene(name):
+    # Rule's nominal false-failure rate: 1% per scene with an exact reference (Sidak at 0.01); this
+    # integrator passed every scene at these spp for seeds 0-2 (measured).
+    spp = SUITE_SPP.get(name, DEFAULT_SPP)
+    mean, m2 = suite.render_moments(name, "dvr_multiple_mc", spp=spp, res=RES, seed=0)
+    ref, var = suite.reference(name)
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(m2))
+    passed, fraction, details = suite.accept(mean, ref, var, spp)
+    assert passed, (name, spp, fraction, details)

@@ -1,0 +1,146 @@
+"""Equal-time noise of dvr_multiple_mc against Mitsuba's volpath on Mitsuba's participating-media scenes.
+
+For each of the 12 scenes of the suite (``optical_models.app.suite``), each integrator is
+given the same wall-time budget per render: its spp is set from a timed calibration render
+(spp_cal samples -> spp = spp_cal·budget/t_cal, which sets the sample count, not the error),
+then K renders with independent seeds are timed (warm: each configuration is rendered once
+first, so scene tracing and JIT compilation are excluded; mi.render + dr.sync_thread).
+
+    noise RMSE  = sqrt(mean over pixels and RGB of the per-pixel variance across the K seeds),
+                  the RMS error of one render at that time (no reference needed, no extrapolation);
+    ratio       = noise RMSE(dvr_multiple_mc) / noise RMSE(volpath) at the measured times (reported).
+
+The scenes written for volpathmis (RGB extinction) also get volpathmis as a second baseline.
+Every scene runs in its own subprocess (the JIT hang of Mitsuba #1533).
+
+Run:  .venv/bin/python -m benchmarks.mitsuba_scenes [--budget 1.5] [--seeds 4] [--res 48] [NAMES...]
+Writes benchmarks/results/mitsuba_scenes.json and benchmarks/charts/mitsuba_scenes.png.
+"""
+import argparse
+import json
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+OURS = "dvr_multiple_mc"
+SPP_CAL = 8
+
+
+def _timed(mi, dr, scene, integrator, spp, seed):
+    t0 = time.perf_counter()
+    img = mi.render(scene, integrator=integrator, spp=spp, seed=seed)
+    dr.eval(img)
+    dr.sync_thread()
+    return np.array(img, np.float64)[..., :3], time.perf_counter() - t0
+
+
+def measure(name, budget, seeds, res):
+    """In this process: one scene, every integrator at the same time budget."""
+    import drjit as dr
+    import mitsuba as mi
+    import optical_models as om
+    om.use()
+    from optical_models.app import suite
+    path = suite.scene_path(name)
+    params = suite._xml_integrator_params(path)
+    scene = mi.load_file(str(path), integrator="volpath", spp=SPP_CAL, res=res)
+    names = [OURS, "volpath"] + (["volpathmis"] if suite.reference_integrator(name) == "volpathmis" else [])
+    out = {}
+    for integ_name in names:
+        integrator = mi.load_dict(dict({"type": integ_name}, **params))
+        _timed(mi, dr, scene, integrator, SPP_CAL, 999)                    # warm-up (JIT)
+        _, t_cal = _timed(mi, dr, scene, integrator, SPP_CAL, 998)
+        spp = max(1, int(round(SPP_CAL * budget / t_cal)))
+        imgs, times = [], []
+        for k in range(seeds):
+            img, t = _timed(mi, dr, scene, integrator, spp, 1000 + k)
+            imgs.append(img)
+            times.append(t)
+        imgs = np.stack(imgs)
+        noise = float(np.sqrt(imgs.var(0, ddof=1).mean()))
+        out[integ_name] = {"spp": spp, "time_s": float(np.median(times)), "times_s": times,
+                           "calibration_time_s": t_cal, "noise_rmse": noise,
+                           "image_mean": float(imgs.mean())}
+        dr.flush_kernel_cache()
+        dr.flush_malloc_cache()
+    return {"scene": name, "reference_integrator": suite.reference_integrator(name), "nested_params": params,
+            "integrators": out}
+
+
+def _run_one(name, args):
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.mitsuba_scenes", "--one", name, "--budget",
+                           str(args.budget), "--seeds", str(args.seeds), "--res", str(args.res)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    if proc.returncode != 0:
+        return {"scene": name, "error": (proc.stderr or proc.stdout).strip().splitlines()[-1:]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def chart(rows, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from optical_models.io.imageio import save_figure
+    ok = [r for r in rows if "ratio_vs_volpath" in r]
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    x = np.arange(len(ok))
+    ax.bar(x, [r["ratio_vs_volpath"] for r in ok], color=["tab:orange" if r["scene"].startswith("hetero")
+                                                           else "tab:blue" for r in ok])
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.axhline(0.5, color="k", lw=0.8, ls=":")
+    ax.set_xticks(x, [r["scene"] for r in ok], rotation=40, ha="right", fontsize=8)
+    ax.set_ylabel("equal-time noise RMSE, ours / volpath")
+    ax.set_yscale("log")
+    ax.set_title("dvr_multiple_mc vs volpath on Mitsuba's media scenes (orange: heterogeneous)")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*")
+    ap.add_argument("--budget", type=float, default=1.5, help="wall seconds per render (default 1.5)")
+    ap.add_argument("--seeds", type=int, default=4, help="independent renders per integrator (default 4)")
+    ap.add_argument("--res", type=int, default=48)
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(measure(args.one, args.budget, args.seeds, args.res)))
+        return 0
+    from optical_models.app import suite
+    from optical_models.io.files import atomic_write_text, run_metadata
+    meta = run_metadata(budget_s=args.budget, seeds=args.seeds, res=args.res)
+    rows = []
+    print("%-38s %6s %6s %8s %8s %9s %9s %7s" % ("scene", "spp", "spp_vp", "t ours", "t vp", "rmse ours",
+                                                 "rmse vp", "ratio"))
+    for name in args.names or suite.scene_names():
+        r = _run_one(name, args)
+        if "error" not in r:
+            o, v = r["integrators"][OURS], r["integrators"]["volpath"]
+            r["ratio_vs_volpath"] = o["noise_rmse"] / v["noise_rmse"]
+            if "volpathmis" in r["integrators"]:
+                r["ratio_vs_volpathmis"] = o["noise_rmse"] / r["integrators"]["volpathmis"]["noise_rmse"]
+            print("%-38s %6d %6d %8.2f %8.2f %9.5f %9.5f %7.3f%s" % (
+                name, o["spp"], v["spp"], o["time_s"], v["time_s"], o["noise_rmse"], v["noise_rmse"],
+                r["ratio_vs_volpath"], "  (vs volpathmis %.3f)" % r["ratio_vs_volpathmis"]
+                if "ratio_vs_volpathmis" in r else ""), flush=True)
+        else:
+            print("%-38s ERROR %s" % (name, r["error"]), flush=True)
+        rows.append(r)
+    meta["loadavg_end"] = list(__import__("os").getloadavg())
+    doc = {"run_metadata": meta, "timing": "median warm wall time of mi.render + dr.sync_thread over the seeds; "
+           "each integrator rendered once first (JIT excluded)",
+           "error": "noise_rmse: sqrt(mean over pixels/RGB of the per-pixel variance over independent seeds)",
+           "scenes": rows}
+    atomic_write_text(HERE / "results" / "mitsuba_scenes.json", json.dumps(doc, indent=1))
+    chart(rows, HERE / "charts" / "mitsuba_scenes.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
