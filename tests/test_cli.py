@@ -391,3 +391,16 @@ def test_options_that_do_not_apply_are_refused(tmp_path, capsys, small_vol):
 def test_debug_after_the_subcommand_shows_the_traceback(tmp_path, capsys):
     code, lines = main_cli(capsys, "render", tmp_path / "none.xml", "-o", tmp_path / "o.exr", "--debug")
     assert code == 2 and lines[0].startswith("Traceback") and "none.xml: scene file not found" in lines[-1]
+
+
+def test_internal_faults_exit_1_naming_the_first_cause(capsys, monkeypatch):
+    from optical_models.app import cli
+
+    def fault(args):
+        try:
+            1 / 0
+        except ZeroDivisionError as e:
+            raise RuntimeError("drjit.custom(): error while performing a custom operation (see above)") from e
+    monkeypatch.setattr(cli, "cmd_models", fault)
+    code, lines = main_cli(capsys, "models")
+    assert code == 1 and len(lines) == 1 and "internal error: ZeroDivisionError: division by zero" in lines[0]

@@ -305,8 +305,13 @@ def main(argv=None):
         if isinstance(e, VariantError):
             print("optical-models: error: %s" % e, file=sys.stderr)
             return 2
+        root, seen = e, {id(e)}   # the first cause (Dr.Jit's custom operations say only "see above")
+        while (root.__cause__ or root.__context__) is not None and id(root.__cause__ or root.__context__) not in seen:
+            root = root.__cause__ or root.__context__
+            seen.add(id(root))
+        text = " ".join(str(root).split())
         print("optical-models: internal error: %s: %s (rerun with --debug for a traceback)"
-              % (type(e).__name__, str(e).splitlines()[0] if str(e) else ""), file=sys.stderr)
+              % (type(root).__name__, text[:300]), file=sys.stderr)
         return 1
 
 
