@@ -65,7 +65,7 @@ def _parse_defines(items, flag="-D"):
     return out
 
 
-def _refuse(mode, **options):
+def refuse(mode, **options):
     """Refuse every given option (value not None/False) that does not apply to ``mode``."""
     for name, value in options.items():
         if value not in (None, False, []):
@@ -113,7 +113,7 @@ def cmd_render(args):
         except RuntimeError as e:
             raise render.mitsuba_error(e, "%s: cannot build scene" % args.volume) from None
     else:
-        _refuse("to a scene XML, only with --volume (the XML sets its film and media; use -D for its $parameters)",
+        refuse("to a scene XML, only with --volume (the XML sets its film and media; use -D for its $parameters)",
                 transfer_function=args.transfer_function, width=args.width, height=args.height, sizes=args.sizes,
                 dtype=args.dtype, spacing=args.spacing, max_voxels=args.max_voxels)
         scene = render.load_scene(args.scene, _parse_defines(args.define))
@@ -152,7 +152,7 @@ def cmd_compare(args):
     out = check_output_path(args.output, (".png",), "compare report") if args.output else None
     js = check_output_path(args.json, (".json",), "metrics") if args.json else None
     if args.ladder:
-        _refuse("with --ladder (it renders the fixed ladder of rungs)", against=args.against,
+        refuse("with --ladder (it renders the fixed ladder of rungs)", against=args.against,
                 against_param=args.against_param, against_spp=args.against_spp, integrator=args.integrator,
                 json=args.json)
     _set_budgets(args)

@@ -7,7 +7,7 @@ inputs are read, and removed again, when still empty, if the run fails.
 import math
 import pathlib
 
-from optical_models.app.cli import count, positive
+from optical_models.app.cli import count, positive, refuse
 from optical_models.errors import InputError
 from optical_models.fitting.fit import LM_DENSE_MAX, LM_SOLVERS, LOSSES, OPTIMISERS, PARAMETERISATIONS, fit
 from optical_models.fitting.outputs import write_outputs
@@ -46,7 +46,7 @@ def add_fit_parser(subparsers):
     f.add_argument("--render-targets", type=count, metavar="N",
                    help="with --volume: render it as given from an orbit of N views (+ the held-out one) "
                         "into --out as target_XX.exr and held_out.exr, and stop")
-    f.add_argument("--size", type=count, default=64, help="image size of --render-targets views")
+    f.add_argument("--size", type=count, default=None, help="image size of --render-targets views (default 64)")
     f.add_argument("--max-voxels", type=count, default=None, metavar="N",
                    help="values the --volume file may hold (default 2^27)")
     f.add_argument("--max-tf-points", type=count, default=None, metavar="N",
@@ -103,7 +103,7 @@ def _cli_scene(args):
                                           width=8, height=8, spp=args.spp, integrator_params=ip))
     from optical_models.io.imageio import read_image
     if args.render_targets:
-        n, width, height = args.render_targets, args.size, args.size
+        n, width, height = args.render_targets, args.size or 64, args.size or 64
     else:
         height, width = read_image(args.targets[0]).shape[:2]
     sensors = orbit_sensors(vol, orbit_views(n), width, height, args.spp)
@@ -116,6 +116,11 @@ def cmd_fit(args):
     out = pathlib.Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError("%s: --out is a file, not a folder" % out)
+    if args.scene:
+        refuse("to a scene XML, only with --volume", transfer_function=args.transfer_function, size=args.size,
+                max_voxels=args.max_voxels)
+    elif not args.render_targets:
+        refuse("without --render-targets (the target images set the size)", size=args.size)
     if not (math.isfinite(args.tv_weight) and args.tv_weight >= 0):
         raise InputError("--tv-weight %r: must be finite and >= 0" % args.tv_weight)
     init = _parse_init(args.init)
