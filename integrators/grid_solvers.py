@@ -52,81 +52,10 @@ import numpy as np
 from optical_models.errors import InputError
 from . import media as _media
 from . import terms as _terms
-from .ladder import SingleScatter
+from .grid_scene import EMITTER_SAMPLES, MAX_CELLS, fine_samples, parse_resolution, phase_spec, refuse_opaque_inside, scene_lights
+from .ladder import SINGLE_SCATTER_ROWS, SingleScatter, plugin_doc, read_choice, read_number
+from .params import register_integrator
 
-DEFAULT_RESOLUTION = 16   # the largest grid with dense zonal form factors
-
-
-def _numpy(value):
-    return np.asarray(value, np.float64).reshape(-1)
-
-
-def scene_lights(scene, name):
-    """The scene's emitters as solver lights (directional, point, sky)."""
-    from optical_models.solvers import grid
-    lights = []
-    for emitter in scene.emitters():
-        params, kind = mi.traverse(emitter), emitter.class_name()
-        if kind == "DirectionalEmitter":
-            direction = np.array(emitter.world_transform() @ mi.ScalarVector3f(0, 0, 1)).reshape(-1)
-            lights.append(grid.DirectionalLight(tuple(direction / np.linalg.norm(direction)),
-                                                _numpy(params["irradiance.value"])))
-        elif kind == "PointLight":
-            lights.append(grid.PointLight(tuple(_numpy(params["position"])), _numpy(params["intensity.value"])))
-        elif kind == "ConstantBackgroundEmitter":
-            lights.append(grid.Sky(_numpy(params["radiance.value"])))
-        else:
-            raise InputError("integrator %s: emitter %s is not supported by the grid solvers "
-                             "(directional, point, constant)" % (name, kind))
-    return lights
-
-
-def phase_spec(medium):
-    """The solvers' phase description of the medium's phase function."""
-    phase = medium.phase_function()
-    kind = phase.class_name()
-    if kind == "IsotropicPhaseFunction":
-        return "isotropic"
-    if kind == "HGPhaseFunction":
-        return ("hg", float(np.asarray(mi.traverse(phase)["g"]).reshape(-1)[0]))
-    if kind == "BlinnPhase":
-        return "blinn"
-    raise InputError("phase function %s is not supported by the grid solvers (isotropic, hg, blinn)" % kind)
-
-
-def parse_resolution(value, name):
-    """``resolution``: 0 (auto), n (voxels along the longest axis) or "nx ny nz"."""
-    parts = str(value).replace(",", " ").split()
-    try:
-        cells = [int(v) for v in parts]
-    except ValueError:
-        cells = []
-    if len(cells) not in (1, 3) or min(cells) < 0 or (len(cells) == 3 and min(cells) < 1):
-        raise InputError("integrator %s: field 'resolution': %r is not n >= 0 or three integers "
-                         "'nx ny nz' >= 1" % (name, value))
-    return cells[0] if len(cells) == 1 else tuple(cells)
-
-
-def fine_samples(scene, medium, resolution):
-    """The medium's (sigma_t, albedo, emission) at the cell centres of a 2x-supersampled voxel
-    grid, as [z, y, x, C] tensors (attached to the AD graph when the medium's parameters are),
-    and (fine spacing, origin, world bbox)."""
-    bbox = _media.medium_bbox(scene, medium)
-    lo, ext = np.array(bbox.min, np.float64), np.array(bbox.extents(), np.float64)
-    if isinstance(resolution, tuple):
-        res = np.asarray(resolution, int)                                        # (x, y, z)
-    else:
-        own = getattr(medium, "resolution", lambda: None)() or (DEFAULT_RESOLUTION,) * 3
-        cells = resolution or min(DEFAULT_RESOLUTION, max(own))
-        res = np.maximum(1, np.rint(cells * ext / ext.max())).astype(int)
-    fine = 2 * res
-    axes = [lo[i] + (np.arange(fine[i]) + 0.5) * ext[i] / fine[i] for i in range(3)]
-    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-    p = mi.Point3f(x.ravel(), y.ravel(), z.ravel())
-    shape = tuple(int(n) for n in fine[::-1]) + (dr.size_v(mi.Spectrum),)
-    zero = dr.zeros(mi.Spectrum, dr.width(p))      # constant (homogeneous) media return one value
-    samples = [mi.TensorXf(dr.ravel(zero + v, order="F"), shape) for v in _media.optical_properties(medium, p, True)]
-    return samples, (tuple(ext / fine), tuple(lo), bbox)
 
 
 def _state(scene):
@@ -213,12 +142,25 @@ class GridSolverIntegrator(SingleScatter):
 
     def __init__(self, props):
         super().__init__(props)
-        self.resolution = parse_resolution(props.get("resolution", 0), self.name)
-        self.order = int(props.get("order", self.default_order))
+        n = self.name
+        max_cells = int(read_number(props, n, "max_cells", MAX_CELLS, int, lo=1))
+        self.resolution = parse_resolution(props.get("resolution", 0), n, max_cells)
+        self.order = None
+        if self.orders:
+            self.order = int(read_number(props, n, "order", self.default_order, int))
+            if self.order not in self.orders:
+                raise InputError("integrator %s: field 'order': %d is not one of %s"
+                                 % (n, self.order, ", ".join(map(str, self.orders))))
+        self.settings = dict(tol=read_number(props, n, "tol", self.default_tol, lo=0, hi=0.5, open_lo=True),
+                             max_iter=int(read_number(props, n, "max_iter", self.default_max_iter, int, lo=1,
+                                                      hi=10 ** 6)))
+        if self.methods:
+            self.settings["method"] = read_choice(props, n, "method", self.methods[0], self.methods)
+        self.emitter_samples = int(read_number(props, n, "emitter_samples", EMITTER_SAMPLES, int, lo=1, hi=4096))
         self.export = props.get("export", "")
         self.solution, self._state, self.radiance = None, None, None
 
-    default_order = 0
+    orders, default_order, methods = (), None, ()
 
     def _medium(self, scene):
         media = _media.scene_media(scene)
@@ -251,9 +193,12 @@ class GridSolverIntegrator(SingleScatter):
             return self.radiance, self._geometry[2]
         import jax.numpy as jnp
         medium = self._medium(scene)
+        refuse_opaque_inside(scene, medium, self.name)
         with dr.suspend_grad():
             samples, self._geometry = fine_samples(scene, medium, self.resolution)
-        self._lights, self._phase = scene_lights(scene, self.name), phase_spec(medium)
+        center = np.array(self._geometry[2].center(), np.float64).reshape(-1)
+        self._lights = scene_lights(scene, self.name, center, self.emitter_samples)
+        self._phase = phase_spec(medium)
         from optical_models.solvers.grid import legendre_moments
         self._g1 = float(legendre_moments(self._phase, 1)[1])
         self._channels = int(samples[0].shape[-1])
@@ -324,45 +269,118 @@ class GridSolverIntegrator(SingleScatter):
         return super().marcher(scene)
 
     def to_string(self):
-        return "%s, resolution=%s, order=%d]" % (super().to_string()[:-1], self.resolution or "auto",
-                                                        self.order)
+        return "%s, resolution=%s, order=%s]" % (super().to_string()[:-1], self.resolution or "auto",
+                                                 self.order)
+
+
+GRID_ROWS = """\
+     * - resolution
+       - |int| or |string|
+       - Solver voxels along the medium's longest axis, or ``"nx ny nz"``; 0: the medium's own grid,
+         at most 16 (Default: 0)
+     * - max_cells
+       - |int|
+       - Budget of solver voxels; a finer ``resolution`` is refused before anything is allocated
+         (Default: 262144 = 64³)
+     * - emitter_samples
+       - |int|
+       - Solver lights per area light or envmap (sampled from the medium's centre), 1..4096
+         (Default: 64)
+     * - export
+       - |string|
+       - Write the multiply scattered radiance L_ms as a Mitsuba .vol to this path (Default: none)
+     * - tol
+       - |float|
+       - Relative tolerance of the solve, in (0, 0.5] (Default: %s)
+     * - max_iter
+       - |int|
+       - Most iterations of the solve; non-convergence warns (Default: %d)
+"""
+
+GRID_PROSE = """\
+g(X, ω) = E + S_1 + S_ms (module docstring): E and S_1 are the ``dvr_single_scatter`` terms at full
+resolution, S_ms = a·tau·L_ms the solver's multiple scattering on the grid, looked up trilinearly.
+Opaque surfaces are lit as by the rungs (one emitter sample, volpath's one bounce).
+
+Lights: directional, point and constant emitters enter the solve as they are; area, spot and envmap
+emitters as ``emitter_samples`` sampled solver lights (``grid_scene.sampled_lights``: exact at the
+medium's centre, the emitter's cosine and the spot's falloff across the medium are missed).
+
+**Where it fails.** Other emitters are refused in one line naming the emitter. One medium per scene, with null boundaries and no surface inside its bounding box (refused in one
+line naming the shape). Opaque surfaces outside the medium shadow S_1 (exact feelers) but not the
+grid's S_ms. Multiple scattering between surfaces and the medium is absent. The grid's error
+(resolution, angular order) is in the module docstring and the README.
+"""
+
+
+def grid_doc(title, extra_rows, tol, max_iter, equation):
+    return plugin_doc(title, extra_rows + GRID_ROWS % (tol, max_iter) + SINGLE_SCATTER_ROWS,
+                      equation + GRID_PROSE)
 
 
 class Zonal(GridSolverIntegrator):
+    __doc__ = grid_doc("Zonal method, isotropic multiple scattering (``dvr_zonal``)", """\
+     * - method
+       - |string|
+       - ``auto`` (fixed point while the spectral radius of a·F < 0.9, else GMRES), ``fixed_point``
+         or ``gmres`` (Default: ``auto``)
+""", 1e-5, 500, """\
+Max eq16: g(X_i) = E(X_i) + a(X_i)·Σ_j F_ij·g(X_j)·V_j/V_i, form factors F_ij by exchange areas
+(balanced to exact conservation). The zonal method is isotropic: it has no angular ``order``
+(the parameter is refused), and an anisotropic phase function's multiple scattering is treated
+as isotropic (a warning says so).
+""")
     name = "dvr_zonal"
+    default_tol, default_max_iter, methods = 1e-5, 500, ("auto", "fixed_point", "gmres")
 
     def solve(self, gm, lights, phase):
         from optical_models.solvers.zonal import solve_zonal
         if phase != "isotropic":
             warnings.warn("dvr_zonal: the zonal method (eq16) assumes isotropic scattering; the "
                           "multiple scattering of phase %r is treated as isotropic" % (phase,))
-        return solve_zonal(gm, lights)
+        return solve_zonal(gm, lights, **self.settings)
 
 
 class DiscreteOrdinates(GridSolverIntegrator):
+    __doc__ = grid_doc("Discrete ordinates S_N (``dvr_discrete_ordinates``)", """\
+     * - order
+       - |int|
+       - N of the level-symmetric quadrature: 2, 4, 6 or 8 (Default: 4)
+     * - method
+       - |string|
+       - ``auto``, ``source_iteration`` or ``gmres`` (Default: ``auto``)
+""", 1e-4, 200, """\
+The transport equation (eq15) swept along the N(N+2) directions of the S_N set, in-scattering
+by the medium's phase function; the first angular moment of the collided radiance is kept for
+anisotropic phase functions. Ray effects at low order in thin media (a warning says so).
+""")
     name = "dvr_discrete_ordinates"
-    default_order = 4
+    orders, default_order, default_tol, default_max_iter = (2, 4, 6, 8), 4, 1e-4, 200
+    methods = ("auto", "source_iteration", "gmres")
 
     def solve(self, gm, lights, phase):
         from optical_models.solvers.ordinates import solve_ordinates
-        return solve_ordinates(gm, lights, order=self.order, phase=phase)
+        return solve_ordinates(gm, lights, order=self.order, phase=phase, **self.settings)
 
 
 class SphericalHarmonics(GridSolverIntegrator):
+    __doc__ = grid_doc("Spherical harmonics P_N (``dvr_pn``)", """\
+     * - order
+       - |int|
+       - 1 (P1, diffusion) or 3 (SP3) (Default: 1)
+""", 1e-5, 2000, """\
+The collided fluence of eq15 in the P1 (diffusion) or SP3 approximation, solved by
+preconditioned conjugate gradients; the phase function enters through its Legendre moments.
+Diffusion is poor in thin or strongly absorbing media and near boundaries.
+""")
     name = "dvr_pn"
-    default_order = 1
+    orders, default_order, default_tol, default_max_iter = (1, 3), 1, 1e-5, 2000
 
     def solve(self, gm, lights, phase):
         from optical_models.solvers.harmonics import solve_pn
-        return solve_pn(gm, lights, order=self.order, phase=phase)
-
-
-def _available(module):
-    import importlib.util
-    return importlib.util.find_spec("optical_models.solvers." + module) is not None
+        return solve_pn(gm, lights, order=self.order, phase=phase, **self.settings)
 
 
 def register():
-    for cls, module in ((Zonal, "zonal"), (DiscreteOrdinates, "ordinates"), (SphericalHarmonics, "harmonics")):
-        if _available(module):
-            mi.register_integrator(cls.name, lambda props, cls=cls: cls(props))
+    for cls in (Zonal, DiscreteOrdinates, SphericalHarmonics):
+        register_integrator(cls.name, cls)

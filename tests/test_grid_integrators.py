@@ -80,9 +80,10 @@ def test_unsupported_emitter_is_a_clear_error():
     scene = mi.load_dict({"type": "scene", "sensor": {"type": "perspective", "film": {
         "type": "hdrfilm", "width": 4, "height": 4}},
         "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "dvr", "sigma_t": 1.0}},
-        "spot": {"type": "spot", "to_world": T().look_at(origin=[0, 3, 0], target=[0, 0, 0], up=[0, 0, 1])}})
+        "projector": {"type": "projector", "irradiance": 1.0,
+                      "to_world": T().look_at(origin=[0, 3, 0], target=[0, 0, 0], up=[0, 0, 1])}})
     from optical_models.app.render import render
-    with pytest.raises(om.InputError, match="SpotLight is not supported by the grid solvers"):
+    with pytest.raises(om.InputError, match="Projector is not supported by the grid solvers"):
         render(scene, integrator=mi.load_dict({"type": "dvr_zonal", "resolution": 4}), spp=1)
 
 
@@ -104,3 +105,60 @@ def test_solution_cached_with_an_hg_phase():
     first = integ.solution
     mi.render(scene, integrator=integ, spp=1, seed=1)
     assert integ.solution is first and integ.radiance.shape[-1] == 12
+
+
+# ------------------------------------------------------------------ parameters (issues 14, 16)
+def construct(cls, **values):
+    from integrators import params
+    props = mi.Properties(cls.name)
+    for k, v in values.items():
+        props[k] = v
+    return params.checked(cls, props)
+
+
+@pytest.mark.parametrize("solver,field,value,message", [
+    ("Zonal", "resolution", 10000, "10000 gives up to 1000000000000 voxels, above the budget max_cells=262144"),
+    ("DiscreteOrdinates", "resolution", "100 100 100", "above the budget max_cells=262144"),
+    ("SphericalHarmonics", "resolution", -2, "'resolution': -2 is not n >= 0"),
+    ("Zonal", "order", 2, "unknown or inapplicable parameter 'order'"),
+    ("DiscreteOrdinates", "order", 5, "'order': 5 is not one of 2, 4, 6, 8"),
+    ("SphericalHarmonics", "order", 2, "'order': 2 is not one of 1, 3"),
+    ("SphericalHarmonics", "method", "gmres", "unknown or inapplicable parameter 'method'"),
+    ("Zonal", "method", "newton", "'method': 'newton' is not one of auto, fixed_point, gmres"),
+    ("DiscreteOrdinates", "tol", -1.0, "'tol': -1.0 must be a finite number > 0 and <= 0.5"),
+    ("Zonal", "tol", float("nan"), "'tol': nan must be"),
+    ("SphericalHarmonics", "max_iter", 0, "'max_iter': 0 must be an integer >= 1"),
+    ("Zonal", "step_size", 0.0, "'step_size': 0.0 must be a finite number > 0"),
+])
+def test_bad_solver_parameters_refused_in_one_line(solver, field, value, message):
+    from integrators import grid_solvers
+    with pytest.raises(om.InputError) as e:
+        construct(getattr(grid_solvers, solver), **{field: value})
+    assert message in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_solver_settings_reach_the_solver():
+    """max_iter=1 stops the solve unconverged (a warning says so); the defaults converge."""
+    from integrators import grid_solvers
+    scene = cube(size=4)
+    for cls, kw in ((grid_solvers.Zonal, {"method": "fixed_point"}), (grid_solvers.DiscreteOrdinates, {}),
+                    (grid_solvers.SphericalHarmonics, {})):
+        short = construct(cls, resolution=4, max_iter=1, tol=1e-6, **kw)
+        with pytest.warns(UserWarning, match="did not converge"):
+            mi.render(scene, integrator=short, spp=1)
+        assert not short.solution.converged
+        default = construct(cls, resolution=4, **kw)
+        mi.render(scene, integrator=default, spp=1)
+        assert default.solution.converged, cls.name
+
+
+def test_surface_inside_the_medium_refused():
+    """An opaque sphere inside the medium's box: the grid solve could not see it; refused naming it."""
+    d = {"type": "scene", "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 4, "height": 4},
+                                     "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0])},
+         "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "dvr", "sigma_t": 1.0}},
+         "ball": {"type": "sphere", "radius": 0.3, "bsdf": {"type": "diffuse"}},
+         "sun": {"type": "directional", "direction": [0, -1, 0]}}
+    from optical_models.app.render import render
+    with pytest.raises(om.InputError, match="shape 'ball' \\(BSDF SmoothDiffuse\\) lies in the medium's bounding box"):
+        render(mi.load_dict(d), integrator=mi.load_dict({"type": "dvr_pn", "resolution": 4}), spp=1)
