@@ -140,7 +140,7 @@ def run_config(case, model, params, nz, width, lateral=LATERAL, meas=None):
 
 
 def run_case(case, log):
-    from optical_models.app.render import plugin_exists
+    from optical_models.io.scenes import plugin_exists
     c = CASES[case]
     meas = measurements(case)
     log("== %s: %s" % (case, {k: v for k, v in c.items()}))

@@ -107,7 +107,7 @@ def _err(x, ref, noise, own_noise):
 
 def run_scene(name, scene, spp_ref, spp, log):
     import mitsuba as mi
-    from optical_models.app.render import plugin_exists
+    from optical_models.io.scenes import plugin_exists
     log("scene %s" % name)
     ref, refinfo = reference(scene, spp_ref, log)
     noise = refinfo["noise_rel_l2"]

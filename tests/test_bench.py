@@ -1,4 +1,4 @@
-"""Smoke test of the `bench` machinery (benchmarks/bench.py): a tiny run of one scene.
+"""Smoke test of the `bench` machinery (optical_models/app/bench.py): a tiny run of one scene.
 
 8x8 pixels, --quick references, one point per series: checks the JSON schema, that
 every point was measured, that the chart and the summary table are written, and the

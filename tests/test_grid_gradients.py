@@ -14,7 +14,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from optical_models.app.render import plugin_exists
+from optical_models.io.scenes import plugin_exists
 from helpers import KEY, RES, check_gradient, grad_scene, random_medium
 
 SOLVERS = ["dvr_pn", "dvr_discrete_ordinates", "dvr_zonal"]

@@ -153,7 +153,7 @@ def plan(name, h0, quick):
 
 
 def _grid_solver_series(quick):
-    from optical_models.app.render import plugin_exists
+    from optical_models.io.scenes import plugin_exists
     out = []
     for model, (knob, values) in GRID_SOLVERS.items():
         if plugin_exists(model):
@@ -164,7 +164,7 @@ def _grid_solver_series(quick):
 # ---------------------------------------------------------------- rendering
 
 def _integrator(model, params):
-    from optical_models.app.render import make_integrator
+    from optical_models.io.scenes import make_integrator
     return make_integrator(model, params)
 
 
