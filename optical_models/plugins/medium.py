@@ -114,9 +114,9 @@ class DVRMedium(mi.Medium):
      * - has_spectral_extinction
        - |bool|
        - Whether tau varies across channels (Default: true)
-     * - (nested phase)
+     * - phase
        - |phase|
-       - Phase function (Default: isotropic); microflake phase functions are refused
+       - Nested phase function (Default: isotropic); microflake phase functions are refused
 
     The two forms and what the integrators read from the medium are in the
     module docstring. **Where it fails:** a rotated or mirrored gridvolume
