@@ -10,7 +10,6 @@ Examples are derandomized (a fixed seed: the same inputs on every run) and bound
 OPTICAL_MODELS_FUZZ_EXAMPLES per property (default 25, ~15 s; ``make fuzz`` runs 1000).
 """
 import gzip
-import io
 import json
 import os
 import re

@@ -143,10 +143,8 @@ class TransferFunction:
     def from_opacity(cls, x, alpha, opacity_distance, albedo=0.0, emission=0.0, field_range=None,
                      name="transfer_function"):
         """Authored as opacity alpha per distance l: tau = -log1p(-alpha) / l exactly (alpha < 1)."""
-        distance = float(_floats(opacity_distance, "", "opacity_distance")) if np.ndim(opacity_distance) == 0 \
-            else opacity_distance
-        tau = opacity_to_extinction(alpha, distance)
-        return cls(x, tau, albedo, emission, field_range, name, "opacity", distance)
+        tau = opacity_to_extinction(alpha, opacity_distance)   # validates the distance
+        return cls(x, tau, albedo, emission, field_range, name, "opacity", float(opacity_distance))
 
     # ------------------------------------------------------------------ validation
     def _validate(self):
