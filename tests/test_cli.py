@@ -1,4 +1,5 @@
-"""The command line end to end, in subprocesses: success paths and every bad input.
+"""The command line end to end: success paths and every bad input, in subprocesses (the first
+tests) and in process through main(argv) (the cases of issue 16, which are many and fast).
 
 Each bad input must exit with code 2, print one line naming the file/field/value,
 show no traceback, and leave no output file behind.
