@@ -8,11 +8,14 @@ eye) the core integrates
 front to back, through every medium the ray crosses: the scene is traced,
 null-BSDF boundaries switch the medium (``si.target_medium``), the sensor's
 medium holds at the eye, and the segment inside each medium is clipped to its
-bounding box (``media.segment``). At the end of the ray I0 is what the scene's
-emitters give: the environment for an escaping ray, the emission of an area
-emitter that is hit. An opaque (non-null) surface ends the ray; it is black
-apart from its own emission (no surface shading: this is a volume renderer).
-Shadow feelers use the same core with g = 0 and I0 = 1 (0 at an opaque hit).
+bounding box (``media.segment``). Only a medium transition changes the medium.
+Where the ray meets a surface, ``integrators.surfaces`` gives I0 (the
+environment for an escaping ray, an emitter's radiance, with ``lit`` an opaque
+surface's direct light from one emitter sample) and where the ray goes on
+(straight through null lobes, along a sampled lobe for the ray's one bounce,
+after which sources see ``Context.first`` false), as volpath max_depth=2 does.
+Shadow feelers use the same core with g = 0 and I0 = 1 (0 at an opaque hit,
+``eval_null_transmission`` at a null-flagged one).
 
 Each segment is cut into steps [a, b] of length h = ``step_size`` (the first
 one is u·h with u in (0, 1], random when ``jitter``). With tau0, g0 at a and

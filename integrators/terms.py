@@ -15,7 +15,9 @@ medium, active)`` returning a Spectrum (per RGB channel, or mono):
                          drops T_light (eq12: light unattenuated); with shadows
                          T_light is the shadow feeler, the transmittance
                          toward the light marched by the same core with g = 0,
-                         or looked up in a ``light_cache.LightCache``.
+                         or looked up in a ``light_cache.LightCache``. S is
+                         gathered only before the ray's one bounce
+                         (``ctx.first``; volpath max_depth=2).
   ``add(*terms)``        the sum of terms (e.g. a grid solver's S(X, ω) + E).
 
 Phase p is the medium's own phase function (``medium.phase_function()``,

@@ -251,14 +251,17 @@ def test_mono_works_spectral_refuses(variant, expect):
 
 
 # ------------------------------------------------------------------ surfaces (integrators.surfaces)
-def surface_scene(integrator, ball_bsdf, albedo, env=0.4):
-    """A homogeneous cube in front of a diffuse wall, a ball of ``ball_bsdf`` beside it, lit by a
-    spherical area lamp, a point light and (``env``) a constant sky."""
+def surface_scene(integrator, ball_bsdf, albedo, env=0.4, ball_medium=False):
+    """A homogeneous cube in front of a diffuse wall, a ball of ``ball_bsdf`` beside it (holding a
+    second medium with ``ball_medium``), lit by a spherical area lamp, a point light and (``env``) a
+    constant sky."""
     shapes = {"wall": {"type": "rectangle", "to_world": T().translate([0, 0, -2]).scale(4),
                        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.7, 0.5, 0.3]}}},
               "ball": {"type": "sphere", "center": [1.3, -0.6, -0.8], "radius": 0.6, "bsdf": ball_bsdf},
               "lamp": {"type": "sphere", "center": [2.0, 2.0, 0.5], "radius": 0.4,
                        "emitter": {"type": "area", "radiance": 4.0}}}
+    if ball_medium:
+        shapes["ball"]["interior"] = {"type": "homogeneous", "sigma_t": 2.0, "albedo": albedo}
     light = {"type": "point", "position": [-1.5, 2.5, 1.5], "intensity": 3.0}
     med = {"type": "homogeneous", "sigma_t": 1.2, "albedo": albedo}
     return box_scene(integrator, med, res=8, view=2.4, origin=(0.2, 0.3, 4), env=env, light=light,
@@ -278,6 +281,18 @@ def test_lit_surfaces_single_scatter_equals_volpath_depth2(ball):
     Welch t-test, alpha 1e-4 (mean), 1e-4/4 (tiles)."""
     ours = surface_scene(ladder("dvr_single_scatter", jitter=True, step_size=0.05), BALLS[ball], 0.8)
     theirs = surface_scene({"type": "volpath", "max_depth": 2}, BALLS[ball], 0.8)
+    assert_same_mean(passes(ours, 8, 16), passes(theirs, 8, 128))
+
+
+@pytest.mark.parametrize("ball", ["dielectric", "thindielectric"])
+def test_dielectric_boundary_around_a_medium(ball):
+    """A medium inside a smooth (thin) dielectric ball: the rung follows the specular chain as volpath
+    max_depth=2 counts it (refraction is the one bounce: no medium light inside the smooth dielectric;
+    the thin dielectric's transmission is null and keeps it); 8 x 16 spp vs 8 x 128, Welch t-test,
+    alpha 1e-4 (mean), 1e-4/4 (tiles)."""
+    ours = surface_scene(ladder("dvr_single_scatter", jitter=True, step_size=0.05), BALLS[ball], 0.8,
+                         ball_medium=True)
+    theirs = surface_scene({"type": "volpath", "max_depth": 2}, BALLS[ball], 0.8, ball_medium=True)
     assert_same_mean(passes(ours, 8, 16), passes(theirs, 8, 128))
 
 

@@ -91,3 +91,27 @@ def test_report_orders(capsys):
         for q in sorted(march.QUADRATURES):
             order, errors = measured_order(q)
             print("\n%s: measured order %.2f, errors %s" % (q, order, ", ".join("%.2e" % e for e in errors)))
+
+
+def test_shadow_feeler_stops_short_of_the_light():
+    """A feeler toward a sample on a spherical area light sees T = 1 in vacuum and exp(-tau·l) through
+    a slab of medium: it ends at maxt (Ray3f's third positional argument is the time, which once
+    let feelers run on and hit the light's own shape) and short of it by the shadow epsilon."""
+    scene = mi.load_dict({"type": "scene",
+                          "lamp": {"type": "sphere", "center": [0, 0, 3], "radius": 0.5,
+                                   "emitter": {"type": "area", "radiance": 1.0}},
+                          "box": {"type": "cube", "bsdf": {"type": "null"},
+                                  "interior": {"type": "homogeneous", "sigma_t": 0.5},
+                                  "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale([5, 5, 0.5])}})
+    n = 256
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(1, n)
+    for z, tau_l in ((2.2, 0.0), (-1.0, 0.5)):     # above the slab, below it (1 unit of medium)
+        it = dr.zeros(mi.Interaction3f, n)
+        it.p = mi.Point3f(0, 0, z)
+        ds, _ = scene.sample_emitter_direction(it, sampler.next_2d(), False)
+        from integrators.terms import shadow_maxt
+        feeler = march.Marcher(scene, end="transmittance", rr_threshold=0)
+        T, _ = feeler.march(dr.ADMode.Primal, sampler, it.p, ds.d, shadow_maxt(ds), 0, True)
+        expected = np.exp(-tau_l / np.abs(np.array(ds.d.z)))     # slant path through the slab
+        np.testing.assert_allclose(np.array(T[0]), expected, rtol=1e-4)
