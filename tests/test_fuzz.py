@@ -105,6 +105,32 @@ def test_mutated_volume_files(tmp_path_factory, kind, shape, edits):
     assert time.perf_counter() - t0 < SECONDS
 
 
+def mostly(good):
+    """``good`` three times in four, else an arbitrary argument."""
+    return st.integers(0, 3).flatmap(lambda i: good if i else ARG)
+
+
+ARG = st.none() | st.integers(-3, 10 ** 12) | st.floats() | st.text(max_size=3) | st.booleans() | \
+    st.lists(st.integers(-2, 6) | st.floats(-1, 6), max_size=4) | st.tuples(st.integers(1, 4), st.integers(1, 4))
+
+
+@FUZZ
+@given(sizes=mostly(st.sampled_from([(4, 4, 2), (2, 2, 2), (4, 2, 2)])),
+       dtype=mostly(st.sampled_from(["uint8", "float32", "uint16"])), spacing=mostly(st.none()),
+       endian=mostly(st.sampled_from(["little", "big"])))
+def test_raw_loader_arguments(tmp_path_factory, sizes, dtype, spacing, endian):
+    path = tmp_path_factory.mktemp("raw") / "r.raw"
+    path.write_bytes(bytes(range(32)))   # 4x4x2 uint8, or 4x2x1 float32 ...
+    try:
+        vol = om.load_volume(path, sizes=sizes, dtype=dtype, spacing=spacing, endian=endian)
+    except InputError as e:
+        refused_in_one_line(e, "r.raw")
+    else:
+        event("accepted")
+        assert np.isfinite(vol.data).all() and vol.data.size * np.dtype(vol.dtype).itemsize == 32
+        assert all(np.isfinite(vol.spacing)) and min(vol.spacing) > 0
+
+
 NRRD_FIELDS = {
     "type": st.sampled_from(["uint8", "float", "short", "int64", "complex", "", "uchar uchar"]),
     "dimension": st.sampled_from(["3", "4", "2", "0", "-3", "x", "99999999999999999999"]),
@@ -182,6 +208,22 @@ def test_transfer_function_json(points, changed, dropped):
     back = TF.loads(tf.dumps(), "round trip").values()   # what is accepted writes back the same values
     for key in v:
         np.testing.assert_allclose(back[key], v[key], rtol=1e-12, atol=1e-300)
+
+
+@FUZZ
+@given(x=mostly(st.sampled_from([[0, 1, 2], [0.5]])), tau=mostly(st.sampled_from([1.0, [0, 1, 2]])),
+       albedo=mostly(st.sampled_from([0.5, [0.1, 0.2, 1]])), emission=mostly(st.just(0.0)),
+       field_range=mostly(st.none() | st.just((0, 2))))
+def test_transfer_function_api(x, tau, albedo, emission, field_range):
+    try:
+        tf = TF(x, tau, albedo, emission, field_range)
+    except InputError as e:
+        refused_in_one_line(e, "field '")
+        return
+    event("accepted")
+    v = tf.values()
+    assert np.all(np.diff(tf.x) > 0) and all(np.isfinite(a).all() and (a >= 0).all() for a in v.values())
+    assert np.isfinite(tf.eval_numpy(np.linspace(-1, 3, 7))[0]).all()
 
 
 @FUZZ
@@ -302,5 +344,51 @@ def test_render_command_line(tmp_path_factory, capsys, source, output, options):
         assert new == {output}, (argv, new)
         image = read_image(tmp / output)
         assert np.isfinite(image).all() and (image >= 0).all()
+    dr.flush_kernel_cache()
+    dr.flush_malloc_cache()
+
+
+COMPARE_OPTION = st.one_of(
+    st.tuples(st.sampled_from(["--spp", "--against-spp", "--max-pixels", "--max-render-hours"]), TOKEN),
+    st.tuples(st.sampled_from(["--against", "--integrator"]),
+              st.sampled_from(["volpath", "dvr_absorption", "dvr_single_scatter", "dvr_nope"])),
+    st.tuples(st.sampled_from(["-A", "-D"]), st.sampled_from(["max_depth=2", "max_depth", "=1", "max_depth=x",
+                                                              "res=4", "bogus=1"])),
+    st.tuples(st.sampled_from(["-o", "--json"]), st.sampled_from(["r.png", "m.json", "missing/r.png", "sub"])),
+    st.tuples(st.sampled_from(["--ladder", "-q"])))
+
+
+@FUZZ
+@given(scene=st.sampled_from(["s.xml", "s.xml", "missing.xml", "nosensor.xml"]),
+       options=st.lists(COMPARE_OPTION, max_size=3))
+def test_compare_command_line(tmp_path_factory, capsys, scene, options):
+    from optical_models.app.cli import main
+    tmp = tmp_path_factory.mktemp("compare")
+    (tmp / "s.xml").write_text(FUZZ_SCENE)
+    (tmp / "nosensor.xml").write_text("<scene version='3.0.0'/>")
+    (tmp / "sub").mkdir()
+    before = set(os.listdir(tmp))
+    argv = ["compare", scene, "--spp", "1", "--against-spp", "1", "-q"] + [v for option in options for v in option]
+    cwd = os.getcwd()
+    os.chdir(tmp)
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    finally:
+        os.chdir(cwd)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code in (0, 2), (argv, code, err)
+    new = set(os.listdir(tmp)) - before
+    if code == 2:
+        event("refused")
+        assert len(err) == 1 and "error" in err[0], (argv, err)
+        assert not new, (argv, new)
+    else:
+        event("compared")
+        last = {option[0]: option[1] for option in options if option[0] in ("-o", "--json")}   # the last one wins
+        assert new == set(last.values()), (argv, new)
+        if "m.json" in new:
+            assert np.isfinite(json.loads((tmp / "m.json").read_text())["rmse"])
     dr.flush_kernel_cache()
     dr.flush_malloc_cache()
