@@ -1,8 +1,8 @@
 """Equal-time noise of dvr_multiple_mc against Mitsuba's volpath on Mitsuba's participating-media scenes.
 
 For each of the 12 scenes of the suite (``optical_models.app.suite``), each integrator is
-given the same wall-time budget per render: its spp is set from a timed calibration render
-(spp_cal samples -> spp = spp_cal·budget/t_cal, which sets the sample count, not the error),
+given the same wall-time budget per render: its spp is set by timed calibration renders
+(spp -> spp·budget/t, three times, which sets the sample count, not the error),
 then K renders with independent seeds are timed (warm: each configuration is rendered once
 first, so scene tracing and JIT compilation are excluded; mi.render + dr.sync_thread).
 
@@ -29,6 +29,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 OURS = "dvr_multiple_mc"
 SPP_CAL = 8
+CALIBRATIONS = 3
 
 
 def _timed(mi, dr, scene, integrator, spp, seed):
@@ -54,8 +55,10 @@ def measure(name, budget, seeds, res):
     for integ_name in names:
         integrator = mi.load_dict(dict({"type": integ_name}, **params))
         _timed(mi, dr, scene, integrator, SPP_CAL, 999)                    # warm-up (JIT)
-        _, t_cal = _timed(mi, dr, scene, integrator, SPP_CAL, 998)
-        spp = max(1, int(round(SPP_CAL * budget / t_cal)))
+        spp, t_cal = SPP_CAL, None
+        for k in range(CALIBRATIONS):        # the render time is affine in spp: iterate to the budget
+            _, t_cal = _timed(mi, dr, scene, integrator, spp, 990 + k)
+            spp = max(1, int(round(spp * budget / t_cal)))
         imgs, times = [], []
         for k in range(seeds):
             img, t = _timed(mi, dr, scene, integrator, spp, 1000 + k)

@@ -214,7 +214,9 @@ def test_gradient_matches_finite_differences(key):
     sigma = rng.uniform(0.5, 2.0, (4, 4, 4, 1)).astype(np.float32)
     sigma[0, 0, 0, 0] = 6.0                                       # sets the (single-cell) majorant
     albedo = rng.uniform(0.3, 0.9, (4, 4, 4, 1)).astype(np.float32)
-    v = rng.uniform(-1, 1, (4, 4, 4, 1)).astype(np.float32)
+    # a one-signed direction: its derivative is far from 0 (a random-signed v gave a mean derivative
+    # within the noise of 0, so "AD is not zero" could only be tested by chance)
+    v = rng.uniform(0, 1, (4, 4, 4, 1)).astype(np.float32)
     v[0, 0, 0, 0] = 0
     scene = _grad_scene(sigma, albedo)
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1, "majorant_resolution": 1})
