@@ -23,7 +23,7 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q tests
 
-# The property-based suite of tests/test_fuzz.py with 1000 examples per property (make test runs 25; 2000 ran in 4 min here).
+# The property-based suite of tests/test_fuzz.py with 1000 examples per property (make test runs 25, ~10 s; 1000 took 233 s on the 2-core dev machine).
 fuzz: setup
 	OPTICAL_MODELS_FUZZ_EXAMPLES=1000 $(PY) -m pytest -q tests/test_fuzz.py
 
