@@ -405,3 +405,20 @@ def test_internal_faults_exit_1_naming_the_first_cause(capsys, monkeypatch):
     monkeypatch.setattr(cli, "cmd_models", fault)
     code, lines = main_cli(capsys, "models")
     assert code == 1 and len(lines) == 1 and "internal error: ZeroDivisionError: division by zero" in lines[0]
+
+
+def test_read_image_refuses_fifos_huge_headers_and_nonfinite_pixels(tmp_path):
+    import OpenEXR
+    from optical_models.errors import InputError
+    from optical_models.io.imageio import read_image
+    image = np.ones((4, 5, 3), np.float32)
+    image[1, 2, 0] = np.nan
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 {"RGB": image}).write(str(tmp_path / "nan.exr"))
+    with pytest.raises(InputError, match=r"nan.exr: the image has 1 non-finite values .* \(x 2, y 1\); not used"):
+        read_image(tmp_path / "nan.exr")
+    with pytest.raises(InputError, match=r"nan.exr: header 'dataWindow': 5x4 pixels, over the budget of 19"):
+        read_image(tmp_path / "nan.exr", max_pixels=19)
+    os.mkfifo(tmp_path / "fifo.png")
+    with pytest.raises(InputError, match="fifo.png: image file is not a regular file"):
+        read_image(tmp_path / "fifo.png")

@@ -1,5 +1,5 @@
-"""Property-based fuzzing (hypothesis) of every input surface: volume files, transfer-function
-JSON, the dvr medium's parameters and the command line.
+"""Property-based fuzzing (hypothesis) of every input surface: volume and image files,
+transfer-function JSON, the dvr medium's parameters and the command line.
 
 The one property everywhere: an input is either accepted and gives valid values (finite data,
 a validated transfer function, finite optical properties, exit 0 with a file that reads back)
@@ -129,6 +129,23 @@ def test_raw_loader_arguments(tmp_path_factory, sizes, dtype, spacing, endian):
         event("accepted")
         assert np.isfinite(vol.data).all() and vol.data.size * np.dtype(vol.dtype).itemsize == 32
         assert all(np.isfinite(vol.spacing)) and min(vol.spacing) > 0
+
+
+@FUZZ
+@given(ext=st.sampled_from([".exr", ".png"]), size=st.tuples(st.integers(1, 6), st.integers(1, 6)), edits=EDITS)
+def test_mutated_image_files(tmp_path_factory, ext, size, edits):
+    from optical_models.io.imageio import read_image, write_image
+    path = tmp_path_factory.mktemp("img") / ("i" + ext)
+    image = np.random.default_rng(size[0]).random(size + (3,)).astype(np.float32)
+    write_image(path, image)
+    path.write_bytes(_mutate(path.read_bytes(), edits))
+    try:
+        back = read_image(path)
+    except InputError as e:
+        refused_in_one_line(e, path.name)
+    else:
+        event("accepted")
+        assert back.dtype == np.float32 and back.ndim == 3 and back.shape[2] == 3 and np.isfinite(back).all()
 
 
 NRRD_FIELDS = {

@@ -5,7 +5,9 @@ the target, re-read before it is renamed (an EXR must give back the same
 pixels, a PNG its signature and width x height), so a failure (a full disk
 included) leaves no file. An image with NaN or Inf values is refused (one
 line: how many, and the first pixel), never written silently. ``read_image``
-returns linear float32 [height, width, 3] (PNG is decoded from sRGB).
+returns linear float32 [height, width, 3] (PNG is decoded from sRGB) from a
+regular file of at most ``MAX_IMAGE_PIXELS`` (an EXR's header is checked before
+its pixels are read), and refuses NaN or Inf pixels the same way.
 """
 import pathlib
 import struct
@@ -17,6 +19,7 @@ from optical_models.io import files
 from optical_models.io.files import atomic_write
 
 FORMATS = (".exr", ".png")
+MAX_IMAGE_PIXELS = 8192 * 8192
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -25,15 +28,14 @@ def check_output_path(path):
     return files.check_output_path(path, FORMATS, "output")
 
 
-def check_finite(path, image):
+def check_finite(path, image, what="not written"):
     """Refuse an image with NaN or Inf values (naming how many and the first pixel)."""
     a = np.asarray(image)
     bad = ~np.isfinite(a)
     if bad.any():
         y, x = (int(i) for i in np.argwhere(bad)[0][:2])
         raise InputError("%s: the image has %d non-finite values (NaN or Inf) of %d, the first at pixel "
-                         "(x %d, y %d); not written (a scene value that is NaN or overflows float32?)"
-                         % (path, int(bad.sum()), a.size, x, y))
+                         "(x %d, y %d); %s" % (path, int(bad.sum()), a.size, x, y, what))
 
 
 def linear_to_srgb(x):
@@ -90,7 +92,7 @@ def write_image(path, image):
     """Write a finite linear image to ``path`` (.exr linear, .png sRGB 8-bit), atomically, verified."""
     path = check_output_path(path)
     rgb = _rgb(image)
-    check_finite(path, rgb)
+    check_finite(path, rgb, "not written (a scene value that is NaN or overflows float32?)")
     return atomic_write(path, lambda tmp: _write(tmp, rgb), lambda tmp: _verify(tmp, rgb))
 
 
@@ -109,14 +111,21 @@ def _verify_png_header(tmp):
             raise ValueError("no PNG header")
 
 
-def read_image(path):
-    """Linear float32 [h, w, 3] from an EXR or PNG file."""
+def read_image(path, max_pixels=MAX_IMAGE_PIXELS):
+    """Linear float32 [h, w, 3] from an EXR or PNG file (finite, at most ``max_pixels``)."""
     path = pathlib.Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise InputError("%s: image file not found" % path)
+    if not path.is_file():
+        raise InputError("%s: image file is not a regular file" % path)
     try:
         if path.suffix.lower() == ".exr":
             import OpenEXR
+            with OpenEXR.File(str(path), header_only=True) as f:
+                lo, hi = (np.asarray(v, np.int64) for v in f.header()["dataWindow"])
+            w, h = (int(n) for n in hi - lo + 1)
+            if w * h > max_pixels:
+                raise InputError("%s: header 'dataWindow': %dx%d pixels, over the budget of %d" % (path, w, h, max_pixels))
             with OpenEXR.File(str(path)) as f:
                 channels = f.channels()
                 if "RGB" in channels:
@@ -134,4 +143,6 @@ def read_image(path):
         raise
     except Exception as e:
         raise InputError("%s: cannot read image: %s" % (path, e)) from None
-    return _rgb(image)
+    image = _rgb(image)
+    check_finite(path, image, "not used")
+    return image
