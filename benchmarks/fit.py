@@ -15,6 +15,7 @@ Wall times include JAX tracing and Dr.Jit kernel compilation of the first step
 (``first_step_s`` reports it separately). Writes benchmarks/results/fit.json and
 benchmarks/charts/fit.png.
 """
+import argparse
 import pathlib
 import time
 
@@ -217,7 +218,8 @@ def albedo_grid(om, mi, vol, budget):
             "loss_initial": r.initial_loss, "loss_final": r.final_loss}
 
 
-def main():
+def main(argv=None):
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)   # --help, no options
     import drjit as dr
     import mitsuba as mi
     import optical_models as om

@@ -9,6 +9,7 @@ compilation is excluded) wall times of mi.render + dr.eval. Equal-time RMSE rati
 integrator c = median(RMSE·sqrt(t)) (Monte Carlo error ~ t^-1/2); ratio = c_ours/c_volpath,
 reported with the measured points. Run:  .venv/bin/python -m benchmarks.mc_vs_volpath
 """
+import argparse
 import os
 import pathlib
 import time
@@ -70,7 +71,8 @@ def _render(mi, dr, scene, integ, spp, seed):
     return np.array(img, np.float64)[..., :3]
 
 
-def main():
+def main(argv=None):
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)   # --help, no options
     import drjit as dr
     import mitsuba as mi
     import optical_models as om
