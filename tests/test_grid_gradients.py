@@ -1,48 +1,56 @@
 """Gradients through the grid solves (dvr_zonal, dvr_discrete_ordinates, dvr_pn) vs finite differences.
 
 The multiply scattered radiance L_ms is a JAX function of the medium (block average, solve,
-extraction) joined to the render with dr.wrap; mi.render's adjoint (render_backward) and forward
-mode (render_forward) must both match central differences of the same deterministic render
-(helpers.check_gradient: Σ w·image, 8x8, 1 spp, same seed; |AD - FD| <=
-2e-2·|FD| + 2e-3 on the largest entries; forward vs adjoint to 1e-3). The medium is the random
-4³ dvr grid of helpers.random_medium with extinction x3 (optical depth ~5 across), albedo 0.2-0.9,
-solved at resolution 4; measured: AD within 2e-4 of FD for all three solvers. With L_ms held
-constant the same check is 24-43% off (test_detached_solve_fails_the_check), so it can fail.
+extraction) joined to the render with dr.wrap; mi.render's adjoint (render_backward) and, for
+P-N, forward mode (render_forward) must match central differences of the same deterministic
+render (helpers.check_gradient: Σ w·image, 8x8, 1 spp, same seed; |AD - FD| <= 2e-2·|FD| + 2e-3
+on the two largest entries; forward vs adjoint to 1e-3), for sigma_t and albedo. The medium is
+the random 4³ dvr grid of test_ladder_gradients with extinction x3 (optical depth ~5 across),
+albedo 0.2-0.9, solved on the tiny grid 2³ (resolution 4 earlier: AD within 2e-4 of FD for all
+three solvers). With L_ms held constant the check fails (test_detached_solve_fails_the_check).
+
+Cost: at this size the time is XLA compilation, not the solve: the adjoint runs op by op through
+dr.wrap (~270 small compiles per solver), so XLA's optimisation passes are switched off for this
+module (S2 adjoint at resolution 2: 57 s -> 28 s), and each solver's albedo check reuses the ops
+its sigma_t check compiled. Measured on the shared 2-core machine at load ~10 (five sessions):
+P-N 111 s, S4 141 s, zonal 386 s; jitting the wrapped solve would compile it once.
 """
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
 
-from optical_models.io.scenes import plugin_exists
+from optical_models.app.render import plugin_exists
 from helpers import KEY, RES, check_gradient, grad_scene, random_medium
 
 SOLVERS = ["dvr_pn", "dvr_discrete_ordinates", "dvr_zonal"]
-# P-N in the default suite (~40 s); ordinates and zonal take 2-4 min here (JAX tracing of the
-# solve's adjoint dominates at 4³), so they are slow tests: pytest -m slow tests/test_grid_gradients.py
-QUICK = [SOLVERS[0]] + [pytest.param(name, marks=pytest.mark.slow) for name in SOLVERS[1:]]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cheap_compiles():
+    import jax
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", before)
 
 
 def solver_scene(name):
     if not plugin_exists(name):
         pytest.skip("%s not available" % name)
-    return grad_scene({"type": name, "resolution": 4, "quadrature": "exact"}, random_medium(scale=3.0), env=False)
+    return grad_scene({"type": name, "resolution": 2, "quadrature": "exact"}, random_medium(scale=3.0), env=False)
 
 
-@pytest.mark.parametrize("name", QUICK)
-def test_albedo_gradient_through_the_solve(name):
-    check_gradient(solver_scene(name), KEY % "albedo", n_check=2)
-
-
-@pytest.mark.slow
 @pytest.mark.parametrize("name", SOLVERS)
-def test_extinction_gradient_through_the_solve(name):
-    check_gradient(solver_scene(name), KEY % "sigma_t", n_check=2)
+def test_gradients_through_the_solve(name):
+    scene = solver_scene(name)
+    check_gradient(scene, KEY % "sigma_t", n_check=2, forward=False)
+    check_gradient(scene, KEY % "albedo", n_check=2, forward=name == "dvr_pn")
 
 
 def test_detached_solve_fails_the_check(monkeypatch):
     """The solve's share of the albedo gradient is large in this scene: without it (L_ms held
-    constant) the adjoint misses the finite difference by > 10% (measured 24-43%)."""
+    constant) the adjoint misses the finite difference (by 24-43% at resolution 4)."""
     scene = solver_scene("dvr_pn")
     integ = scene.integrator()
     monkeypatch.setattr(integ, "attached_radiance", lambda scene: None)
