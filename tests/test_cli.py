@@ -422,3 +422,14 @@ def test_read_image_refuses_fifos_huge_headers_and_nonfinite_pixels(tmp_path):
     os.mkfifo(tmp_path / "fifo.png")
     with pytest.raises(InputError, match="fifo.png: image file is not a regular file"):
         read_image(tmp_path / "fifo.png")
+
+
+def test_scene_naming_a_fifo_or_a_device_is_refused_before_mitsuba_opens_it(tmp_path, capsys):
+    os.mkfifo(tmp_path / "fifo.vol")
+    for target, name in ((tmp_path / "fifo.vol", "fifo.vol"), ("/dev/zero", "/dev/zero")):
+        xml = scene_file(tmp_path, "named.xml", medium='<medium type="heterogeneous" name="interior"><volume '
+                         'type="gridvolume" name="sigma_t"><string name="filename" value="%s"/></volume></medium>'
+                         % target)
+        refused(capsys, "render", xml, "-o", tmp_path / "o.exr", fragments=("named.xml", name, "not a regular file"))
+    refused(capsys, "render", tmp_path / "fifo.vol", "-o", tmp_path / "o.exr",
+            fragments=("fifo.vol: scene file is not a regular file",))

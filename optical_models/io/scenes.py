@@ -71,14 +71,31 @@ def mitsuba_error(e, where):
     return InputError("%s: %s" % (where, msg))
 
 
-def _bad_vol_file(path, defines):
-    """The error of the first .vol file named in a scene XML whose header does not read, or None."""
-    from optical_models.io.volume_formats import read_vol_header
+def _named_files(path, defines, pattern=r"[^\"']+"):
+    """The files a scene XML names in a value="..." or filename="..." attribute (relative to its folder)."""
     text = path.read_text(errors="replace")
     for name, value in (defines or {}).items():
         text = text.replace("$" + name, str(value))
-    for filename in re.findall(r"value\s*=\s*[\"']([^\"']+\.vol)[\"']", text):
-        full = pathlib.Path(filename) if os.path.isabs(filename) else path.parent / filename
+    for filename in re.findall(r"(?:value|filename)\s*=\s*[\"'](%s)[\"']" % pattern, text):
+        yield pathlib.Path(filename) if os.path.isabs(filename) else path.parent / filename
+
+
+def _check_named_files(path, defines):
+    """Refuse a FIFO, device or directory named as a file (Mitsuba would block in open() or read forever)."""
+    import stat
+    for full in _named_files(path, defines):
+        try:
+            mode = os.stat(full).st_mode
+        except (OSError, ValueError):
+            continue   # not a file name, or missing: Mitsuba says which
+        if not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):
+            raise InputError("%s: %s is not a regular file (a FIFO or a device)" % (path, full))
+
+
+def _bad_vol_file(path, defines):
+    """The error of the first .vol file named in a scene XML whose header does not read, or None."""
+    from optical_models.io.volume_formats import read_vol_header
+    for full in _named_files(path, defines, r"[^\"']+\.vol"):
         try:
             read_vol_header(full.name, str(full))
         except InputError as err:
@@ -90,8 +107,11 @@ def load_scene(path, defines=None):
     """Load a Mitsuba scene XML; ``defines`` maps $name parameters to values."""
     import mitsuba as mi
     path = pathlib.Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise InputError("%s: scene file not found" % path)
+    if not path.is_file():
+        raise InputError("%s: scene file is not a regular file" % path)
+    _check_named_files(path, defines)
     try:
         return mi.load_file(str(path), **(defines or {}))
     except RuntimeError as e:
