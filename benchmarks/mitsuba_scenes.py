@@ -54,11 +54,12 @@ def measure(name, budget, seeds, res):
     out = {}
     for integ_name in names:
         integrator = mi.load_dict(dict({"type": integ_name}, **params))
-        _timed(mi, dr, scene, integrator, SPP_CAL, 999)                    # warm-up (JIT)
         spp, t_cal = SPP_CAL, None
         for k in range(CALIBRATIONS):        # the render time is affine in spp: iterate to the budget
+            _timed(mi, dr, scene, integrator, spp, 980 + k)                 # warm-up: a new spp may recompile
             _, t_cal = _timed(mi, dr, scene, integrator, spp, 990 + k)
             spp = max(1, int(round(spp * budget / t_cal)))
+        _timed(mi, dr, scene, integrator, spp, 999)
         imgs, times = [], []
         for k in range(seeds):
             img, t = _timed(mi, dr, scene, integrator, spp, 1000 + k)
