@@ -41,8 +41,9 @@ def sampled_lights(emitter, center, samples):
         it = dr.zeros(mi.Interaction3f, n * n)
         it.p = mi.Point3f(*[float(c) for c in center])
         ds, w = emitter.sample_direction(it, u, True)
-    w = np.array(w, np.float64).reshape(n * n, -1) / (n * n)
-    d, p, dist = (np.array(v, np.float64).reshape(n * n, -1) for v in (ds.d, ds.p, ds.dist))
+        zero = dr.zeros(mi.Float, n * n)          # (literal results have width 1)
+        w, d, p, dist = ((np.array(v + zero, np.float64).reshape(-1, n * n).T) for v in (w, ds.d, ds.p, ds.dist))
+    w = w / (n * n)
     lights = []
     for j in np.flatnonzero(np.any(w > 0, axis=1)):
         if emitter.is_environment():
@@ -107,19 +108,31 @@ def parse_resolution(value, name, max_cells=MAX_CELLS):
     return cells[0] if len(cells) == 1 else tuple(cells)
 
 
+SURFACE_PROBES = 64          # per axis: 4096 area-uniform points per shape for the test below
+
+
 def refuse_opaque_inside(scene, medium, name):
     """A grid solve carries scattered light through its voxels: an opaque or non-null surface
-    inside the medium's bbox would be ignored. Refuse it in one line naming the shape."""
+    inside the medium's bbox would be ignored. Refuse it in one line naming the shape. A shape is
+    inside when one of 4096 stratified points of its surface is (a background mesh whose bbox
+    encloses the medium is not)."""
     box = _media.medium_bbox(scene, medium)
-    for shape in scene.shapes():
+    i = np.arange(SURFACE_PROBES ** 2)
+    u = mi.Point2f((i % SURFACE_PROBES + 0.5) / SURFACE_PROBES, (i // SURFACE_PROBES + 0.5) / SURFACE_PROBES)
+    lo, hi = mi.Point3f(box.min), mi.Point3f(box.max)
+    for number, shape in enumerate(scene.shapes()):
         bsdf = shape.bsdf()
         flags = int(bsdf.flags()) if bsdf is not None else 0
         if flags & int(mi.BSDFFlags.Null) and not flags & (_surfaces.DELTA_LOBES | int(mi.BSDFFlags.Smooth)):
             continue
-        if box.overlaps(mi.ScalarBoundingBox3f(shape.bbox())):
-            raise InputError("integrator %s: shape %r (BSDF %s) lies in the medium's bounding box: the grid "
+        if not box.overlaps(mi.ScalarBoundingBox3f(shape.bbox())):
+            continue
+        with dr.suspend_grad():
+            p = shape.sample_position(0.0, u).p
+        if dr.any(dr.all((p > lo) & (p < hi))):
+            raise InputError("integrator %s: shape %d %r (BSDF %s) lies in the medium's bounding box: the grid "
                              "solvers need null boundaries and no surfaces inside the medium"
-                             % (name, shape.id() or shape.class_name(), bsdf.class_name() if bsdf else "none"))
+                             % (name, number, shape.id() or shape.class_name(), bsdf.class_name() if bsdf else "none"))
 
 
 def fine_samples(scene, medium, resolution):

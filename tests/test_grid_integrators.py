@@ -160,5 +160,5 @@ def test_surface_inside_the_medium_refused():
          "ball": {"type": "sphere", "radius": 0.3, "bsdf": {"type": "diffuse"}},
          "sun": {"type": "directional", "direction": [0, -1, 0]}}
     from optical_models.app.render import render
-    with pytest.raises(om.InputError, match="shape 'ball' \\(BSDF SmoothDiffuse\\) lies in the medium's bounding box"):
+    with pytest.raises(om.InputError, match="shape 0 'ball' \\(BSDF SmoothDiffuse\\) lies in the medium's bounding box"):
         render(mi.load_dict(d), integrator=mi.load_dict({"type": "dvr_pn", "resolution": 4}), spp=1)
