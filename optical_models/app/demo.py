@@ -13,7 +13,7 @@ extinction floor of its diffusion coefficients covers under 25% of the voxels (a
 warns; at 16 its conjugate gradients also stall at a residual ~4e-4). On 4³ blocks
 the largest optical depth across the grid of the bucky preset is 1.9, under the 2
 below which P1 warns that the medium is too thin, so the demo's transfer function
-is the preset with its extinction doubled (the same for every model).
+is the preset with its extinction x1.25 (depth 2.4; the same for every model).
 """
 import numpy as np
 
@@ -23,7 +23,7 @@ from optical_models.io.imageio import save_figure
 from optical_models.errors import InputError
 
 
-TAU_SCALE = 2.0                              # see the module docstring
+TAU_SCALE = 1.25                             # see the module docstring
 SETTINGS = {"dvr_pn": {"resolution": 4}}
 
 
