@@ -18,10 +18,10 @@ volume file may hold), ``--max-tf-points`` (transfer-function control points),
 Options that do not apply to the chosen mode are refused, not ignored.
 """
 import argparse
-import math
 import pathlib
 import sys
 
+from optical_models.app.arguments import count, positive, refuse
 from optical_models.errors import InputError
 
 
@@ -32,29 +32,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, "%s: error: %s (see %s --help)\n" % (self.prog, " ".join(message.split()), self.prog))
 
 
-def count(text):
-    """A positive integer; integral float notation (1e9) is accepted."""
-    try:
-        value = float(text)
-        n = int(value)
-    except (ValueError, OverflowError):
-        raise argparse.ArgumentTypeError("%r is not a positive integer" % text) from None
-    if value != n or n < 1:
-        raise argparse.ArgumentTypeError("%r is not a positive integer" % text)
-    return n
-
-
-def positive(text):
-    """A positive finite number."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError("%r is not a number" % text) from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError("%r is not a positive finite number" % text)
-    return value
-
-
 def _parse_defines(items, flag="-D"):
     out = {}
     for item in items or []:
@@ -63,13 +40,6 @@ def _parse_defines(items, flag="-D"):
             raise InputError("%s %r: expected NAME=VALUE with a non-empty name" % (flag, item))
         out[name.strip()] = value
     return out
-
-
-def refuse(mode, **options):
-    """Refuse every given option (value not None/False) that does not apply to ``mode``."""
-    for name, value in options.items():
-        if value not in (None, False, []):
-            raise InputError("--%s: does not apply %s" % (name.replace("_", "-"), mode))
 
 
 def _volume_scene(args, model):

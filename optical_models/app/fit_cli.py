@@ -7,7 +7,7 @@ inputs are read, and removed again, when still empty, if the run fails.
 import math
 import pathlib
 
-from optical_models.app.cli import count, positive, refuse
+from optical_models.app.arguments import count, positive, refuse
 from optical_models.errors import InputError
 from optical_models.fitting.fit import LM_DENSE_MAX, LM_SOLVERS, LOSSES, OPTIMISERS, PARAMETERISATIONS, fit
 from optical_models.fitting.outputs import write_outputs
