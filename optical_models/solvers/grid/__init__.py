@@ -1,4 +1,4 @@
-"""The grid shared by the multiple-scattering solvers: its description for the multiple-scattering solvers (eq15/eq16).
+"""The voxel grid shared by the multiple-scattering solvers (eq15/eq16): medium, lights, traversal, fluence.
 
 Quantities (per channel c, per unit length, consistent with the renderer's
 I(D) = I0·T(0,D) + ∫ g(s)·T(s,D) ds):
