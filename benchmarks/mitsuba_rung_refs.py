@@ -20,8 +20,8 @@ import json
 import pathlib
 import time
 
+from benchmarks.common import write_results
 from optical_models.app import suite
-from optical_models.io.files import atomic_write_text, run_metadata
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "tests" / "data" / "mitsuba_rungs"
@@ -65,7 +65,7 @@ def main(argv=None):
     done = {(r["scene"], r["albedo_zero"]) for r in rows}
     if result.is_file() and args.names:     # a partial run keeps the other scenes' rows
         rows = [r for r in json.loads(result.read_text())["rows"] if (r["scene"], r["albedo_zero"]) not in done] + rows
-    atomic_write_text(result, json.dumps(dict(run_metadata(), rows=rows), indent=1))
+    write_results("mitsuba_rung_refs", dict(rows=rows))
 
 
 if __name__ == "__main__":

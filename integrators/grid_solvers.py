@@ -305,6 +305,10 @@ Opaque surfaces are lit as by the rungs (one emitter sample, volpath's one bounc
 Lights: directional, point and constant emitters enter the solve as they are; area, spot and envmap
 emitters as ``emitter_samples`` sampled solver lights (``grid_scene.sampled_lights``: exact at the
 medium's centre, the emitter's cosine and the spot's falloff across the medium are missed).
+Measured (``python -m benchmarks.grid_emitters``: dvr cube, optical depth 4, albedo 0.9, zonal 8³,
+relative L2 against dvr_multiple_mc at 1024 spp, whose own noise is 0.027-0.035): directional
+0.041, area 0.078, spot 0.164 (image mean +17%: the falloff), envmap 0.044; single scattering
+alone 0.57, 0.57, 0.60, 0.12.
 
 **Where it fails.** Other emitters are refused in one line naming the emitter. One medium per scene, with null boundaries and no surface inside its bounding box (refused in one
 line naming the shape). Opaque surfaces outside the medium shadow S_1 (exact feelers) but not the

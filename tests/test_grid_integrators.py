@@ -162,3 +162,25 @@ def test_surface_inside_the_medium_refused():
     from optical_models.app.render import render
     with pytest.raises(om.InputError, match="shape 0 'ball' \\(BSDF SmoothDiffuse\\) lies in the medium's bounding box"):
         render(mi.load_dict(d), integrator=mi.load_dict({"type": "dvr_pn", "resolution": 4}), spp=1)
+
+
+@pytest.mark.parametrize("light", ["area", "spot"])
+def test_sampled_emitters_add_the_multiple_scattering(light):
+    """Area and spot emitters enter the solve as sampled solver lights. Measured by
+    benchmarks/grid_emitters.py (zonal 8³, 12x12, MC 1024 spp, reference noise ~0.03): relative L2
+    single scattering 0.57 / 0.60, zonal 0.078 / 0.16 (area / spot; directional light 0.041). Here
+    zonal 6³ against MC at 256 spp (noise ~0.07): the grid must at least halve single scattering's error."""
+    import sys
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    from benchmarks.grid_emitters import lights
+    scene = mi.load_dict({
+        "type": "scene", "light": lights(T)[light],
+        "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0],
+                                                                          up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}},
+        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9}}})
+    ref = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_multiple_mc"}), spp=256, seed=3))
+    single = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_single_scatter"}), spp=16))
+    grid = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_zonal", "resolution": 6}), spp=16))
+    e_single, e_grid = rel_err(single, ref), rel_err(grid, ref)
+    assert e_grid < 0.5 * e_single, (e_single, e_grid)

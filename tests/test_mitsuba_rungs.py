@@ -18,7 +18,6 @@ import pathlib
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 from optical_models.app import suite
@@ -47,7 +46,6 @@ def test_rung_passes_its_volpath_reference(name, rung, albedo_zero):
 
 CRASH = r"""
 import json, sys
-import numpy as np
 import optical_models as om
 from optical_models.errors import InputError
 om.use()
