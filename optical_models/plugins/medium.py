@@ -85,6 +85,13 @@ def _grid_data(vol, name, where):
     return params["data"]
 
 
+
+def _constant_like(v):
+    """A float, an RGB colour, or three numbers (a Python scene dict's list arrives as a 3-vector)."""
+    if isinstance(v, dr.ArrayBase):
+        return len(v) == 3
+    return not isinstance(v, (str, bool)) and isinstance(v, (int, float, mi.Object))
+
 class DVRMedium(mi.Medium):
     r"""Direct-volume-rendering medium (``dvr``)
 
@@ -146,8 +153,7 @@ class DVRMedium(mi.Medium):
                 v = props.get(key, DEFAULTS[key])
                 if isinstance(v, mi.Volume):
                     self._grids[key] = v
-                elif isinstance(v, (str, bool)) or not isinstance(v, (int, float, mi.ScalarColor3d,
-                                                                      mi.ScalarColor3f, mi.Object)):
+                elif not _constant_like(v):
                     raise InputError("%s: parameter '%s' is %r; must be a float, an rgb value or a volume"
                                      % (self._where, key, v))
                 else:
