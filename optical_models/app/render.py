@@ -2,9 +2,10 @@
 
 Rendering with many samples is split into passes with a progress bar; passes use
 distinct seeds and are averaged, which equals one render with the total sample count
-in expectation. The first pass's time gives an estimate: above ``max_hours``
-(default ``MAX_RENDER_HOURS``, raised with ``--max-render-hours``) the render is
-refused, above a minute the estimate is printed (also with ``-q``).
+in expectation. The second pass's time (the first pays the kernel compile and any
+grid solve) gives an estimate: above ``max_hours`` (default ``MAX_RENDER_HOURS``,
+raised with ``--max-render-hours``) the render is refused, above ten minutes the
+estimate is printed (also with ``-q``).
 
 ``check_scene`` runs before any pass: a sensor, a film of at least 1x1 and at most
 ``MAX_PIXELS`` (``--max-pixels``), a sample count >= 1, and Mitsuba's own media
@@ -34,7 +35,7 @@ def _input_error_in(e):
 
 MAX_RENDER_HOURS = 2.0      # estimated render time above which a render is refused
 MAX_PIXELS = 8192 * 8192    # film pixels above which a render is refused
-WARN_SECONDS = 60.0         # estimated render time above which the estimate is printed
+WARN_SECONDS = 600.0        # estimated render time above which the estimate is printed
 
 
 def check_scene(scene, where="scene", max_pixels=None):
@@ -99,9 +100,13 @@ def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, wh
     t0 = time.perf_counter()
     first = min(total, 4)
     acc = np.array(mi.render(scene, integrator=integrator, spp=first, seed=seed), np.float64) * first
-    done, elapsed = first, time.perf_counter() - t0
+    done = first
+    if done < total:   # the first pass paid the kernel compile (and a grid solve): time a warm one
+        k = min(first, total - done)
+        t1 = time.perf_counter()
+        acc += np.array(mi.render(scene, integrator=integrator, spp=k, seed=seed + done), np.float64) * k
+        done, per_spp = done + k, (time.perf_counter() - t1) / k
     if done < total:
-        per_spp = elapsed / done
         estimate = per_spp * total
         if estimate > max_hours * 3600:
             raise InputError("spp: %d samples per pixel would take about %.3g h (%.3g s per sample measured), over "
