@@ -3,8 +3,9 @@
 For each of the 12 scenes of the suite (``optical_models.app.suite``), each integrator is
 given the same wall-time budget per render: its spp is set by timed calibration renders
 (spp -> spp·budget/t, three times, which sets the sample count, not the error),
-then K renders with independent seeds are timed (warm: each configuration is rendered once
-first, so scene tracing and JIT compilation are excluded; mi.render + dr.sync_thread).
+then K renders with independent seeds are timed, the integrators interleaved (warm: each
+configuration is rendered once first, so scene tracing and JIT compilation are excluded;
+mi.render + dr.sync_thread).
 
     noise RMSE  = sqrt(mean over pixels and RGB of the per-pixel variance across the K seeds),
                   the RMS error of one render at that time (no reference needed, no extrapolation);
@@ -51,27 +52,27 @@ def measure(name, budget, seeds, res):
     params = suite._xml_integrator_params(path)
     scene = mi.load_file(str(path), integrator="volpath", spp=SPP_CAL, res=res)
     names = [OURS, "volpath"] + (["volpathmis"] if suite.reference_integrator(name) == "volpathmis" else [])
-    out = {}
-    for integ_name in names:
-        integrator = mi.load_dict(dict({"type": integ_name}, **params))
-        spp, t_cal = SPP_CAL, None
+    integrators = {n: mi.load_dict(dict({"type": n}, **params)) for n in names}
+    spp, t_cal = {}, {}
+    for n, integrator in integrators.items():
+        spp[n] = SPP_CAL
         for k in range(CALIBRATIONS):        # the render time is affine in spp: iterate to the budget
-            _timed(mi, dr, scene, integrator, spp, 980 + k)                 # warm-up: a new spp may recompile
-            _, t_cal = _timed(mi, dr, scene, integrator, spp, 990 + k)
-            spp = max(1, int(round(spp * budget / t_cal)))
-        _timed(mi, dr, scene, integrator, spp, 999)
-        imgs, times = [], []
-        for k in range(seeds):
-            img, t = _timed(mi, dr, scene, integrator, spp, 1000 + k)
-            imgs.append(img)
-            times.append(t)
-        imgs = np.stack(imgs)
-        noise = float(np.sqrt(imgs.var(0, ddof=1).mean()))
-        out[integ_name] = {"spp": spp, "time_s": float(np.median(times)), "times_s": times,
-                           "calibration_time_s": t_cal, "noise_rmse": noise,
-                           "image_mean": float(imgs.mean())}
-        dr.flush_kernel_cache()
-        dr.flush_malloc_cache()
+            _timed(mi, dr, scene, integrator, spp[n], 980 + k)              # warm-up: a new spp may recompile
+            _, t_cal[n] = _timed(mi, dr, scene, integrator, spp[n], 990 + k)
+            spp[n] = max(1, int(round(spp[n] * budget / t_cal[n])))
+        _timed(mi, dr, scene, integrator, spp[n], 999)
+    imgs, times = {n: [] for n in names}, {n: [] for n in names}
+    for k in range(seeds):                   # interleaved, so that a change of machine load hits all alike
+        for n, integrator in integrators.items():
+            img, t = _timed(mi, dr, scene, integrator, spp[n], 1000 + k)
+            imgs[n].append(img)
+            times[n].append(t)
+    out = {}
+    for n in names:
+        a = np.stack(imgs[n])
+        out[n] = {"spp": spp[n], "time_s": float(np.median(times[n])), "times_s": times[n],
+                  "calibration_time_s": t_cal[n], "noise_rmse": float(np.sqrt(a.var(0, ddof=1).mean())),
+                  "image_mean": float(a.mean())}
     return {"scene": name, "reference_integrator": suite.reference_integrator(name), "nested_params": params,
             "integrators": out}
 

@@ -72,8 +72,7 @@ class MultipleMCIntegrator(RBIntegrator):
     * **next-event estimation** from medium and surface vertices (smooth BSDF lobes) in one
       emitter sample; its shadow ray crosses null surfaces and media with residual ratio
       tracking (exact in homogeneous media); combined with phase or BSDF sampling by MIS
-      (power heuristic), and emitter hits weighted accordingly (volpathmis' rule; volpath
-      counts emitter hits only along specular chains);
+      (power heuristic), emitter hits weighted accordingly (full weight after a delta lobe);
     * **Russian roulette** on max(beta)·eta² after ``rr_depth`` vertices.
 
     Gradients (``mi.render`` backward) follow prbvolpath's path replay with detached
@@ -84,8 +83,10 @@ class MultipleMCIntegrator(RBIntegrator):
 
     **Where it fails:** forward-mode differentiation is refused. A majorant that does not
     bound the extinction (a rotated grid whose block bounds fail the sampled check) falls
-    back to one global majorant with a warning. Spectral variants are refused by the media
-    adapter (RGB or mono coefficients only).
+    back to one global majorant with a warning. Paths whose only way to the light is a delta
+    chain (a light seen in a thin dielectric after a medium scattering) are found by BSDF
+    sampling alone, as in volpath: rare bright samples that need a few hundred spp before
+    Mitsuba's z-test accepts the image (tests/test_mitsuba_suite.py).
     """
 
     def __init__(self, props):
