@@ -361,16 +361,24 @@ def test_every_parameter_read_is_in_the_table():
         assert len(names) == len(set(names)) and set(names) <= set(values), (cls.name, names)
 
 
-def test_tiny_step_refused_with_its_bound():
-    """step_size=1e-12 would march 3e12 steps per ray: refused before rendering, naming max_steps."""
+def refusal_of(scene):
     from optical_models.errors import InputError
-    scene = box_scene(ladder("dvr_absorption", step_size=1e-12), dvr(TAU))
     with pytest.raises(Exception) as e:
         mi.render(scene)
     chain = [e.value]
     while chain[-1].__cause__ is not None:
         chain.append(chain[-1].__cause__)
     refusal = [c for c in chain if isinstance(c, InputError)]
-    assert refusal and "above max_steps=1000000 (raise max_steps" in str(refusal[0]), chain
-    img = render(box_scene(ladder("dvr_absorption", step_size=1e-3, max_steps=10 ** 4), dvr(TAU)))
+    assert refusal, chain
+    return str(refusal[0])
+
+
+def test_tiny_step_refused_with_its_bound():
+    """step_size=1e-12 would march 3e12 steps per ray: refused before rendering, naming max_steps;
+    the bound is the medium's bbox diagonal (3.46) / step_size, and raising max_steps allows a step."""
+    assert "needs 3.46e+12 steps across a medium's 3.46-unit bbox, above max_steps=1000000 (raise max_steps" \
+        in refusal_of(box_scene(ladder("dvr_absorption", step_size=1e-12), dvr(TAU)))
+    assert "above max_steps=100 " in refusal_of(box_scene(ladder("dvr_absorption", step_size=0.01, max_steps=100),
+                                                          dvr(TAU)))
+    img = render(box_scene(ladder("dvr_absorption", step_size=0.01, max_steps=400), dvr(TAU)))
     np.testing.assert_allclose(img, ref.beer_lambert(I0, TAU, D), rtol=2e-5)
