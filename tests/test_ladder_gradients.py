@@ -77,3 +77,23 @@ def test_adjoint_memory_constant_in_steps():
     """Peak RSS of a backward render (8x8 px, 64 spp) with ~64 vs ~1024 steps per ray."""
     few, many = adjoint_peak_rss(64), adjoint_peak_rss(1024)
     assert many <= 1.1 * few + 64, (few, many)
+
+
+@pytest.mark.parametrize("rung,param", [("dvr_absorption", "sigma_t"), ("dvr_single_scatter", "sigma_t"),
+                                        ("dvr_single_scatter", "albedo")])
+def test_gradients_with_a_lit_surface(rung, param):
+    """A diffuse floor under the medium, lit by a directional light whose shadow feelers cross the
+    medium (surfaces=lit): the gradient also flows through the floor's shadow (its adjoint is
+    replayed like a source's feeler). Same tolerance as above."""
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": rung, "rr_threshold": 0.0, "step_size": 0.1, "quadrature": "exact"},
+        "sensor": {"type": "perspective", "fov": 50,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[1, 2, 5], target=[0, -0.5, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": RES, "height": RES, "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": 1}},
+        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": random_medium()},
+        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": 0.6},
+                  "to_world": mi.ScalarTransform4f().translate([0, -1.5, 0]).rotate([1, 0, 0], -90).scale(4)},
+        "light": {"type": "directional", "direction": [0.3, -1, -0.2], "irradiance": 2.0}})
+    check_gradient(scene, KEY % param, n_check=3)
