@@ -184,3 +184,21 @@ def test_sampled_emitters_add_the_multiple_scattering(light):
     grid = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_zonal", "resolution": 6}), spp=16))
     e_single, e_grid = rel_err(single, ref), rel_err(grid, ref)
     assert e_grid < 0.5 * e_single, (e_single, e_grid)
+
+
+def test_every_solver_parameter_in_the_table_is_read():
+    """Each solver's docstring table lists what it reads: all of its rows at valid values are accepted."""
+    from integrators import grid_solvers, params
+    values = dict(step_size=0.1, quadrature="linear", jitter=True, rr_threshold=0.01, max_steps=10, surfaces="black",
+                  max_depth=2, rr_depth=3, shadows=False, shadow_mode="cache", cache_resolution=8, resolution="4 4 2",
+                  max_cells=64, export="", tol=1e-3, max_iter=20, emitter_samples=4)
+    orders = {"dvr_zonal": None, "dvr_discrete_ordinates": 2, "dvr_pn": 3}
+    methods = {"dvr_zonal": "gmres", "dvr_discrete_ordinates": "source_iteration", "dvr_pn": None}
+    for cls in (grid_solvers.Zonal, grid_solvers.DiscreteOrdinates, grid_solvers.SphericalHarmonics):
+        names = [n for n, _, _ in params.parameter_table(cls)]
+        given = dict(values, order=orders[cls.name], method=methods[cls.name])
+        integrator = construct(cls, **{k: given[k] for k in names})
+        assert integrator.settings["tol"] == 1e-3 and integrator.settings["max_iter"] == 20, cls.name
+        assert set(names) <= set(given), (cls.name, names)
+        assert ("order" in names) == (orders[cls.name] is not None), (cls.name, names)
+        assert ("method" in names) == (methods[cls.name] is not None), (cls.name, names)
