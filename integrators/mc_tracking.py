@@ -2,15 +2,15 @@
 
 Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majorant``):
 
-* ``free_flight``: delta tracking to the next real scattering, with history-aware
-  spectral tracking for RGB extinction (one grey majorant mu >= max_channel tau):
+* ``free_flight``: delta tracking to the next real scattering (exact sampling in a
+  homogeneous grey medium), with history-aware spectral tracking for RGB extinction (one grey majorant mu >= max_channel tau):
   at every tentative collision the emission C·tau/mu is scored, then scattering
   or a null collision is chosen with P_s = mean(beta·sigma_s)/mean(beta·(sigma_s+sigma_n)),
   P_n = 1 - P_s (absorption is a weight, not an event), so the mean of the RGB
   throughput beta never grows and no channel can blow up (Mitsuba issue #1846).
 * ``transmittance``: residual ratio tracking of a shadow ray across null-BSDF
-  surfaces (their ``eval_null_transmission``) and media changes; an opaque
-  surface ends it with T = 0.
+  surfaces (their ``eval_null_transmission``) and media changes (closed form
+  exp(-tau·l) in homogeneous media); an opaque surface ends it with T = 0.
 
 In the derivative modes both re-evaluate their weights attached and
 back-propagate them with the replayed remaining radiance (path replay,
@@ -43,7 +43,9 @@ class Media:
             bbox, res, grid, low = medium_grid(scene, m, cells, box)
             if bbox is None and bounded:   # homogeneous inside boundary shapes: clip to them
                 bbox = mi.ScalarBoundingBox3f(box.min - 1e-4 * box.extents(), box.max + 1e-4 * box.extents())
-            entries.append((bbox, res, grid * (1 + margin), low))
+            homogeneous = m.is_homogeneous()
+            entries.append((bbox, res, grid * (1 + margin), low, homogeneous,
+                            homogeneous and float(low.min()) >= float(grid.max())))
         self.tables = MajorantTables(entries)
 
     def phase(self, med):
@@ -60,6 +62,31 @@ def medium_interaction(p, d, t):
     return mei
 
 
+def _grey_flight(M, sampler, o, d, t0, t1, med, beta, L, δL, active, mode):
+    """Free flight in a homogeneous medium of grey tau, sampled exactly: s = -ln(1-u)/tau from t0.
+    A collision before t1 scores the emission C and scatters with weight albedo (the path ends
+    where the albedo is 0); past t1 the weight is 1. In the derivative modes the ratios
+    tau·T(s)/pdf(s) and T(l)/P(s > l) (value 1) are re-evaluated attached."""
+    is_primal = mode == dr.ADMode.Primal
+    with dr.resume_grad(when=not is_primal):
+        sigma_t, albedo, emission = M.lanes.properties(med, o + d * t0, active)
+        mu = dr.detach(sigma_t[0])
+        s = -dr.log(1 - sampler.next_1d(active)) / dr.select(mu > 0, mu, 1.0)
+        col = active & (mu > 0) & (t0 + s < t1)
+        s = dr.select(col, s, t1 - t0)
+        ratio = dr.select(col, sigma_t, 1.0) * dr.exp(-sigma_t * s)
+        ratio = ratio / dr.detach(dr.select(ratio > 0, ratio, 1.0))
+        contrib = dr.select(col, beta * emission * ratio, 0.0)
+        w = dr.select(col, albedo, 1.0) * ratio
+        L = mi.Spectrum(L) + dr.detach(contrib if is_primal else -contrib)
+        if not is_primal and (dr.grad_enabled(contrib) or dr.grad_enabled(w)):
+            Lo = dr.detach(dr.select(active & (w != 0), L / w, 0.0))
+            dr.backward(δL * (contrib + dr.select(active, w, 0.0) * Lo))
+    scattered = col & dr.any(albedo != 0)
+    beta = dr.select(active, beta * dr.detach(w), beta)
+    return dr.select(active, t0 + s, t0), scattered, col & ~scattered, mi.Spectrum(beta), L
+
+
 @dr.syntax
 def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode):
     """Delta tracking along o + t·d, t < t_max, in each lane's medium ``med``.
@@ -70,51 +97,62 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode):
     is_primal = mode == dr.ADMode.Primal
     tab, lanes = M.tables, M.lanes
     ff, t, t1 = dda_clip(tab, med, o, d, t_max, mi.Bool(active) & (med != 0))
-    cell, t_next = dda_start(tab, med, o, d, t, ff)
-    tau = -dr.log(1 - sampler.next_1d(ff))
     scattered, absorbed = mi.Bool(False), mi.Bool(False)
     beta, L = mi.Spectrum(beta), mi.Spectrum(L)
-    while ff:
-        with dr.resume_grad(when=not is_primal):
-            maj = dda_majorant(tab, med, cell, ff)
-            seg_end = dr.minimum(dr.min(t_next), t1)
-            dtau = maj * (seg_end - t)
-            col = ff & (dtau > tau)
-            cross = ff & ~col
-            tau[cross] = tau - dtau
-            t[cross] = seg_end
-            cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
-            ff &= alive
+    if dr.hint(tab.exact_flights, mode="scalar"):
+        grey = ff & dr.gather(mi.Bool, tab.grey, med, ff)
+        t, scattered, absorbed, beta, L = _grey_flight(M, sampler, o, d, t, t1, med, beta, L, δL, grey, mode)
+        ff &= ~grey
+    if dr.hint(tab.tracked_flights, mode="scalar"):
+        cell, t_next = dda_start(tab, med, o, d, t, ff)
+        tau = -dr.log(1 - sampler.next_1d(ff))
+        while ff:
+            with dr.resume_grad(when=not is_primal):
+                maj = dda_majorant(tab, med, cell, ff)
+                seg_end = dr.minimum(dr.min(t_next), t1)
+                dtau = maj * (seg_end - t)
+                col = ff & (dtau > tau)
+                cross = ff & ~col
+                tau[cross] = tau - dtau
+                t[cross] = seg_end
+                cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
+                ff &= alive
 
-            t[col] = t + tau / maj
-            sigma_t, albedo, emission = lanes.properties(med, o + d * t, col)
-            # emission g = C·tau, scored at every tentative collision
-            contrib = beta * sigma_t * emission / maj
-            L[col] = L + dr.detach(contrib if is_primal else -contrib)
+                t[col] = t + tau / maj
+                sigma_t, albedo, emission = lanes.properties(med, o + d * t, col)
+                # emission g = C·tau, scored at every tentative collision
+                contrib = beta * sigma_t * emission / maj
+                L[col] = L + dr.detach(contrib if is_primal else -contrib)
 
-            # scatter or null (absorption is weighted, not sampled)
-            sigma_s = albedo * sigma_t
-            sigma_n = maj - sigma_t
-            b = dr.detach(beta)
-            den = dr.detach(dr.mean(b * (sigma_s + sigma_n)))
-            p_s = dr.detach(dr.mean(b * sigma_s)) / dr.select(den > 0, den, 1.0)
-            u = sampler.next_1d(col)
-            ev_s = col & (den > 0) & (u < p_s)
-            ev_n = col & (den > 0) & ~ev_s & (p_s < 1)
-            ev_a = col & ~ev_s & ~ev_n
-            w = dr.select(ev_s, sigma_s / dr.select(ev_s, maj * p_s, 1.0),
-                          dr.select(ev_n, sigma_n / dr.select(ev_n, maj * (1 - p_s), 1.0), 0.0))
-            beta[col] = beta * dr.detach(w)
-            if dr.hint(not is_primal and (dr.grad_enabled(contrib) or dr.grad_enabled(w)), mode="scalar"):
-                # one backward per collision: the emission and the weight share sigma_t's
-                # graph, and dr.backward clears what it traverses (ADFlag.ClearEdges)
-                Lo = dr.detach(dr.select((ev_s | ev_n) & (w != 0), L / w, 0.0))
-                dr.backward(δL * (dr.select(col, contrib, 0.0) + w * Lo))
-            scattered |= ev_s
-            absorbed |= ev_a
-            ff &= ev_n | ~col
-            tau[ev_n] = -dr.log(1 - sampler.next_1d(ev_n))
+                # scatter or null (absorption is weighted, not sampled)
+                sigma_s = albedo * sigma_t
+                sigma_n = maj - sigma_t
+                b = dr.detach(beta)
+                den = dr.detach(dr.mean(b * (sigma_s + sigma_n)))
+                p_s = dr.detach(dr.mean(b * sigma_s)) / dr.select(den > 0, den, 1.0)
+                u = sampler.next_1d(col)
+                ev_s = col & (den > 0) & (u < p_s)
+                ev_n = col & (den > 0) & ~ev_s & (p_s < 1)
+                ev_a = col & ~ev_s & ~ev_n
+                w = dr.select(ev_s, sigma_s / dr.select(ev_s, maj * p_s, 1.0),
+                              dr.select(ev_n, sigma_n / dr.select(ev_n, maj * (1 - p_s), 1.0), 0.0))
+                beta[col] = beta * dr.detach(w)
+                if dr.hint(not is_primal and (dr.grad_enabled(contrib) or dr.grad_enabled(w)), mode="scalar"):
+                    # one backward per collision: the emission and the weight share sigma_t's
+                    # graph, and dr.backward clears what it traverses (ADFlag.ClearEdges)
+                    Lo = dr.detach(dr.select((ev_s | ev_n) & (w != 0), L / w, 0.0))
+                    dr.backward(δL * (dr.select(col, contrib, 0.0) + w * Lo))
+                scattered |= ev_s
+                absorbed |= ev_a
+                ff &= ev_n | ~col
+                tau[ev_n] = -dr.log(1 - sampler.next_1d(ev_n))
     return t, scattered, absorbed, beta, L
+
+
+def _roulette(sampler, T, active):
+    """Russian roulette on a small transmittance (pbrt-v4's rule: below 0.05, survive with 1/4)."""
+    rr = active & (dr.max(T) < 0.05)
+    return dr.select(rr, dr.select(sampler.next_1d(rr) < 0.75, 0.0, T / 0.25), T)
 
 
 @dr.syntax
@@ -137,31 +175,40 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
         if dr.hint(len(lanes) > 0, mode="scalar"):
             t_end = dr.minimum(si.t, rem)
             rt, t, t1 = dda_clip(tab, med, o, d, t_end, active & (med != 0))
-            cell, t_next = dda_start(tab, med, o, d, t, rt)
-            tau = -dr.log(1 - sampler.next_1d(rt))
-            while rt:
-                with dr.resume_grad(when=not is_primal):
-                    maj, ctl = dda_majorant(tab, med, cell, rt, minorant=True)
-                    seg_end = dr.minimum(dr.min(t_next), t1)
-                    dtau = (maj - ctl) * (seg_end - t)
-                    col = rt & (dtau > tau)
-                    cross = rt & ~col
-                    t_new = dr.select(col, t + tau / (maj - ctl), seg_end)
-                    T[rt] = T * dr.exp(-ctl * (t_new - t))
-                    tau[cross] = tau - dtau
-                    t[rt] = t_new
-                    cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
-                    rt &= alive
-                    st, _, _ = lanes.properties(med, o + d * t, col)
-                    r = (maj - st) / (maj - ctl)
-                    if dr.hint(not is_primal and adj is not None and dr.grad_enabled(r), mode="scalar"):
-                        dr.backward(r * dr.detach(dr.select(col & (r != 0), adj / r, 0.0)))
-                    T[col] = T * dr.detach(r)
-                    # Russian roulette on a small transmittance (pbrt-v4's rule)
-                    rr = rt & (dr.max(T) < 0.05)
-                    T[rr] = dr.select(sampler.next_1d(rr) < 0.75, 0.0, T / 0.25)
-                    rt &= dr.any(T != 0)
-                    tau[col] = -dr.log(1 - sampler.next_1d(col))
+            if dr.hint(tab.closed_form, mode="scalar"):
+                hom = rt & dr.gather(mi.Bool, tab.homogeneous, med, rt)
+                rt &= ~hom
+                with dr.resume_grad(when=not is_primal):    # exp(-tau·l)
+                    st, _, _ = lanes.properties(med, o + d * t, hom)
+                    T_hom = dr.exp(-st * (t1 - t))
+                    if dr.hint(not is_primal and adj is not None and dr.grad_enabled(T_hom), mode="scalar"):
+                        dr.backward(T_hom * dr.detach(dr.select(hom & (T_hom != 0), adj / T_hom, 0.0)))
+                    T[hom] = T * dr.detach(T_hom)
+                T = _roulette(sampler, T, hom)
+            if dr.hint(tab.tracked, mode="scalar"):
+                cell, t_next = dda_start(tab, med, o, d, t, rt)
+                tau = -dr.log(1 - sampler.next_1d(rt))
+                while rt:
+                    with dr.resume_grad(when=not is_primal):
+                        maj, ctl = dda_majorant(tab, med, cell, rt, minorant=True)
+                        seg_end = dr.minimum(dr.min(t_next), t1)
+                        dtau = (maj - ctl) * (seg_end - t)
+                        col = rt & (dtau > tau)
+                        cross = rt & ~col
+                        t_new = dr.select(col, t + tau / (maj - ctl), seg_end)
+                        T[rt] = T * dr.exp(-ctl * (t_new - t))
+                        tau[cross] = tau - dtau
+                        t[rt] = t_new
+                        cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
+                        rt &= alive
+                        st, _, _ = lanes.properties(med, o + d * t, col)
+                        r = (maj - st) / (maj - ctl)
+                        if dr.hint(not is_primal and adj is not None and dr.grad_enabled(r), mode="scalar"):
+                            dr.backward(r * dr.detach(dr.select(col & (r != 0), adj / r, 0.0)))
+                        T[col] = T * dr.detach(r)
+                        T = _roulette(sampler, T, rt)
+                        rt &= dr.any(T != 0)
+                        tau[col] = -dr.log(1 - sampler.next_1d(col))
         cross = active & (si.t < rem)
         T[cross] = T * si.bsdf().eval_null_transmission(si, cross)
         rem[cross] = rem - si.t
