@@ -3,7 +3,8 @@
 Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majorant``):
 
 * ``free_flight``: delta tracking to the next real scattering (exact sampling in a
-  homogeneous grey medium), with history-aware spectral tracking for RGB extinction (one grey majorant mu >= max_channel tau):
+  homogeneous grey medium), with history-aware spectral tracking for RGB extinction
+  (one grey majorant mu >= max_channel tau):
   at every tentative collision the emission C·tau/mu is scored, then scattering
   or a null collision is chosen with P_s = mean(beta·sigma_s)/mean(beta·(sigma_s+sigma_n)),
   P_n = 1 - P_s (absorption is a weight, not an event), so the mean of the RGB
