@@ -46,6 +46,7 @@ def test_rung_passes_its_volpath_reference(name, rung, albedo_zero):
 
 CRASH = r"""
 import json, sys
+import numpy as np
 import optical_models as om
 from optical_models.errors import InputError
 om.use()
@@ -67,8 +68,10 @@ print("RESULT" + json.dumps(out))
 
 @pytest.mark.parametrize("name", suite.scene_names())
 def test_no_rung_crashes(name):
-    """Every rung renders each of the 12 scenes (finite), or refuses in one line."""
-    proc = subprocess.run([sys.executable, "-c", CRASH, str(suite.scene_path(name)), ",".join(RUNGS)],
+    """Every rung renders each of the 12 scenes (finite), or refuses in one line. dvr_single_scatter and
+    dvr_absorption on the scenes of test_rung_passes_its_volpath_reference are rendered there already."""
+    rungs = RUNGS if name not in scenes() else ("dvr_emission", "dvr_emission_absorption")
+    proc = subprocess.run([sys.executable, "-c", CRASH, str(suite.scene_path(name)), ",".join(rungs)],
                           capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert "RESULT" in proc.stdout, proc.stderr[-2000:]
     result = json.loads(proc.stdout.split("RESULT")[1])
