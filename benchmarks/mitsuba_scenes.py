@@ -9,7 +9,9 @@ mi.render + dr.sync_thread).
 
     noise RMSE  = sqrt(mean over pixels and RGB of the per-pixel variance across the K seeds),
                   the RMS error of one render at that time (no reference needed, no extrapolation);
-    ratio       = noise RMSE(dvr_multiple_mc) / noise RMSE(volpath) at the measured times (reported).
+    ratio       = noise RMSE(dvr_multiple_mc) / noise RMSE(volpath) at the measured times (reported);
+    ratio·sqrt(t_ours / t_volpath) (``ratio_time_matched``) corrects what calibration left of the
+                  time difference, with the variance of a render in 1/spp (both times are printed).
 
 The scenes written for volpathmis (RGB extinction) also get volpathmis as a second baseline.
 Every scene runs in its own subprocess (the JIT hang of Mitsuba #1533).
@@ -121,18 +123,19 @@ def main(argv=None):
     from optical_models.io.files import atomic_write_text, run_metadata
     meta = run_metadata(budget_s=args.budget, seeds=args.seeds, res=args.res)
     rows = []
-    print("%-38s %6s %6s %8s %8s %9s %9s %7s" % ("scene", "spp", "spp_vp", "t ours", "t vp", "rmse ours",
-                                                 "rmse vp", "ratio"))
+    print("%-38s %6s %6s %8s %8s %9s %9s %7s %7s" % ("scene", "spp", "spp_vp", "t ours", "t vp", "rmse ours",
+                                                     "rmse vp", "ratio", "t-match"))
     for name in args.names or suite.scene_names():
         r = _run_one(name, args)
         if "error" not in r:
             o, v = r["integrators"][OURS], r["integrators"]["volpath"]
             r["ratio_vs_volpath"] = o["noise_rmse"] / v["noise_rmse"]
+            r["ratio_time_matched"] = r["ratio_vs_volpath"] * np.sqrt(o["time_s"] / v["time_s"])
             if "volpathmis" in r["integrators"]:
                 r["ratio_vs_volpathmis"] = o["noise_rmse"] / r["integrators"]["volpathmis"]["noise_rmse"]
-            print("%-38s %6d %6d %8.2f %8.2f %9.5f %9.5f %7.3f%s" % (
+            print("%-38s %6d %6d %8.2f %8.2f %9.5f %9.5f %7.3f %7.3f%s" % (
                 name, o["spp"], v["spp"], o["time_s"], v["time_s"], o["noise_rmse"], v["noise_rmse"],
-                r["ratio_vs_volpath"], "  (vs volpathmis %.3f)" % r["ratio_vs_volpathmis"]
+                r["ratio_vs_volpath"], r["ratio_time_matched"], "  (vs volpathmis %.3f)" % r["ratio_vs_volpathmis"]
                 if "ratio_vs_volpathmis" in r else ""), flush=True)
         else:
             print("%-38s ERROR %s" % (name, r["error"]), flush=True)
