@@ -68,13 +68,11 @@ class MultipleMCIntegrator(RBIntegrator):
     * **free flight** by delta tracking against a majorant grid mu >= max_channel tau,
       walked by 3D-DDA (sparse media cost what their occupied cells cost); RGB extinction
       by history-aware spectral tracking (one grey majorant; see ``integrators.mc_tracking``);
-      a medium whose sigma_t is not a grid has one cell of Mitsuba's majorant; a homogeneous
-      medium of grey sigma_t is sampled exactly (s = -ln(1-u)/tau, no null collisions);
+      a medium whose sigma_t is not a grid has one cell of Mitsuba's majorant;
     * **next-event estimation** from medium and surface vertices (smooth BSDF lobes) in one
       emitter sample; its shadow ray crosses null surfaces and media with residual ratio
-      tracking (in homogeneous media the closed form exp(-tau·l)); combined with phase or
-      BSDF sampling by MIS (power heuristic), emitter hits weighted accordingly (full weight
-      after a delta lobe);
+      tracking (exact in homogeneous media); combined with phase or BSDF sampling by MIS
+      (power heuristic), emitter hits weighted accordingly (full weight after a delta lobe);
     * **Russian roulette** on max(beta)·eta² after ``rr_depth`` vertices.
 
     Gradients (``mi.render`` backward) follow prbvolpath's path replay with detached
