@@ -577,16 +577,17 @@ def test_unknown_parameter_refused():
         mi.load_dict({"type": "dvr_multiple_mc", "step_size": 0.1})
 
 
-@pytest.mark.parametrize("sigma_t", [2.0, [0.125, 0.5, 1.0]])
+@pytest.mark.parametrize("sigma_t", [1.0, [0.125, 0.5, 1.0]])
 def test_homogeneous_absorbing_sphere_closed_form(sigma_t):
     """A purely absorbing homogeneous sphere (radius 1, null boundary) against a constant sky of 1,
     seen by an orthographic camera: a pixel's expected value is the pixel-average of
     exp(-sigma_t·2·sqrt(1 - r²)) (Max's eq4 with I0 = 1), here by a 64² sub-pixel midpoint rule.
-    Grey sigma_t (2) takes the exact free-flight sampling, RGB (4·[0.125, 0.5, 1]) the spectral
+    Grey sigma_t (1) takes the exact free-flight sampling, RGB (2·[0.125, 0.5, 1]) the spectral
     tracking. Every sample lies in [0, 1] per channel (0/1, or a product of null weights
     sigma_n/mu), so its variance is at most p(1 - p): z-tests of the image mean and of the central
-    4×4 tile per channel (6 per case, within the N_TESTS budget)."""
-    res, half, spp = 16, 1.2, 64
+    4×4 tile per channel (6 per case, within the N_TESTS budget). Measured: a reference with
+    sigma_t 10% off (grey) or 5% off (RGB) fails it."""
+    res, half, spp = 16, 1.2, 256
     scene = mi.load_dict({
         "type": "scene",
         "integrator": {"type": "dvr_multiple_mc"},
@@ -596,14 +597,14 @@ def test_homogeneous_absorbing_sphere_closed_form(sigma_t):
                    "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}}},
         "sky": {"type": "constant", "radiance": 1.0},
         "ball": {"type": "sphere", "bsdf": {"type": "null"},
-                 "interior": {"type": "homogeneous", "albedo": 0.0, "scale": 4.0 if isinstance(sigma_t, list) else 1.0,
+                 "interior": {"type": "homogeneous", "albedo": 0.0, "scale": 2.0 if isinstance(sigma_t, list) else 1.0,
                               "sigma_t": {"type": "rgb", "value": sigma_t} if isinstance(sigma_t, list) else sigma_t}}})
     img = np.array(mi.render(scene, spp=spp, seed=3), np.float64)[..., :3]
     sub = 64
     u = ((np.arange(res * sub) + 0.5) / (res * sub) * 2 - 1) * half
     r2 = u[None, :] ** 2 + u[:, None] ** 2
     chord = 2 * np.sqrt(np.maximum(1 - r2, 0))
-    sig = np.asarray(sigma_t, np.float64) * 4 if isinstance(sigma_t, list) else np.full(3, sigma_t)
+    sig = np.asarray(sigma_t, np.float64) * 2 if isinstance(sigma_t, list) else np.full(3, sigma_t)
     ref = np.exp(-chord[..., None] * sig).reshape(res, sub, res, sub, 3).mean(axis=(1, 3))
     for sl in (np.s_[:, :], np.s_[6:10, 6:10]):
         n = ref[sl].shape[0] * ref[sl].shape[1] * spp
