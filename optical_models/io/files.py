@@ -114,6 +114,16 @@ def atomic_write_text(path, text, verify=None):
     return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), check)
 
 
+def regular_file(path, what):
+    """``path`` as a Path when it names an existing regular file; else InputError naming ``what`` it should be."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise InputError("%s: %s not found" % (path, what))
+    if not path.is_file():
+        raise InputError("%s: %s is not a regular file" % (path, what))
+    return path
+
+
 def run_metadata(**extra):
     """Machine, CPUs, date, load, Mitsuba variant and the committed commit (``-dirty`` when the tree differs)."""
     def git(*args):

@@ -9,14 +9,13 @@ returns linear float32 [height, width, 3] (PNG is decoded from sRGB) from a
 regular file of at most ``MAX_IMAGE_PIXELS`` (an EXR's header is checked before
 its pixels are read), and refuses NaN or Inf pixels the same way.
 """
-import pathlib
 import struct
 
 import numpy as np
 
 from optical_models.errors import InputError
 from optical_models.io import files
-from optical_models.io.files import atomic_write
+from optical_models.io.files import atomic_write, regular_file
 
 FORMATS = (".exr", ".png")
 MAX_IMAGE_PIXELS = 8192 * 8192
@@ -113,11 +112,7 @@ def _verify_png_header(tmp):
 
 def read_image(path, max_pixels=MAX_IMAGE_PIXELS):
     """Linear float32 [h, w, 3] from an EXR or PNG file (finite, at most ``max_pixels``)."""
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise InputError("%s: image file not found" % path)
-    if not path.is_file():
-        raise InputError("%s: image file is not a regular file" % path)
+    path = regular_file(path, "image file")
     try:
         if path.suffix.lower() == ".exr":
             import OpenEXR

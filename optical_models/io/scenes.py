@@ -12,6 +12,7 @@ import pathlib
 import re
 
 from optical_models.errors import InputError
+from optical_models.io.files import regular_file
 
 MODELS = {
     "dvr_absorption": "absorption only: background through black smoke, I = I0*T",
@@ -106,11 +107,7 @@ def _bad_vol_file(path, defines):
 def load_scene(path, defines=None):
     """Load a Mitsuba scene XML; ``defines`` maps $name parameters to values."""
     import mitsuba as mi
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise InputError("%s: scene file not found" % path)
-    if not path.is_file():
-        raise InputError("%s: scene file is not a regular file" % path)
+    path = regular_file(path, "scene file")
     _check_named_files(path, defines)
     try:
         return mi.load_file(str(path), **(defines or {}))
