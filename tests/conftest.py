@@ -8,6 +8,14 @@ from optical_models import data
 
 om.use()
 
+# JAX's compilation cache on disk, beside Dr.Jit's kernel cache (~/.drjit): the grid solvers' adjoints
+# compile a few hundred small XLA programs, which a warm run then reads back instead of compiling.
+import jax  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", str(pathlib.Path.home() / ".cache" / "optical-models" / "jax"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
 # The big volumes of the project's data catalogue: only benchmarks need them, and the one test that
 # checks presets against them skips (with this path in its reason) when they are absent.
 SHARED_DATA = pathlib.Path(os.environ.get("OPTICAL_MODELS_DATA",

@@ -7,6 +7,7 @@ medium tests' grids and volpath scene (``medium_grid``, ``medium_scene``, ``SIGM
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+from scipy.stats import norm, t as t_dist
 
 T = mi.ScalarTransform4f
 
@@ -161,3 +162,84 @@ def medium_scene(medium, integrator="volpath", depth=3, spp=8):
                     "irradiance": {"type": "rgb", "value": [3, 2.5, 2]}},
             "med": medium,
             "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "med"}}}
+
+
+# ---------------------------------------------------------------- Monte Carlo statistics and scenes
+# Bonferroni over all z- and t-tests of test_multiple_mc*.py (<= N_TESTS) at an overall false-failure rate
+# of 1e-3: |z| < Z_CRIT; a paired t-test over n seeds uses t_crit(n) at the same per-test rate.
+N_TESTS = 400
+Z_CRIT = float(norm.isf(1e-3 / N_TESTS / 2))      # 4.71
+
+
+def t_crit(n):
+    """Two-sided critical value of a t-test over n paired samples at the per-test rate."""
+    return float(t_dist.isf(1e-3 / N_TESTS / 2, n - 1))
+
+
+def mc_batches(scene, integrator, spp, K, seed0):
+    imgs = [np.array(mi.render(scene, integrator=integrator, spp=spp, seed=seed0 + k), np.float64)[..., :3]
+            for k in range(K)]
+    return np.stack(imgs)                      # [K, H, W, 3]
+
+
+def z_tests(a, b, tile=8):
+    """z of image means and tile means (per channel) from per-pixel sample variances."""
+    ma, mb = a.mean(0), b.mean(0)
+    va, vb = a.var(0, ddof=1) / len(a), b.var(0, ddof=1) / len(b)
+    H, W, _ = ma.shape
+    zs = []
+    regions = [(slice(None), slice(None))] + [(slice(i, i + tile), slice(j, j + tile))
+                                               for i in range(0, H, tile) for j in range(0, W, tile)]
+    for r in regions:
+        n = ma[r].shape[0] * ma[r].shape[1]
+        d = ma[r].mean((0, 1)) - mb[r].mean((0, 1))
+        s = np.sqrt((va[r].sum((0, 1)) + vb[r].sum((0, 1))) / n ** 2)
+        zs.append(np.where(s > 0, d / np.maximum(s, 1e-30), 0.0))
+    return np.array(zs)
+
+
+def mc_scene(medium, size=16, sky=0.4, sun=3.0, camera=None, extra=None):
+    d = {"type": "scene",
+         "sensor": camera or {"type": "perspective", "fov": 35,
+                              "to_world": mi.ScalarTransform4f().look_at([0.3, -4.2, 1.0], [0, 0, 0], [0, 0, 1]),
+                              "film": {"type": "hdrfilm", "width": size, "height": size,
+                                       "rfilter": {"type": "box"}},
+                              "sampler": {"type": "independent"}},
+         "sky": {"type": "constant", "radiance": sky},
+         "sun": {"type": "directional", "direction": [0.4, 0.6, -1.0], "irradiance": sun}}
+    if medium is not None:
+        d["box"] = {"type": "cube", "bsdf": {"type": "null"}, "interior": medium}
+    d.update(extra or {})
+    return mi.load_dict(d)
+
+
+def hetero_medium(sigma_t, albedo=0.9, g=0.3):
+    return {"type": "heterogeneous", "scale": 1.0, "albedo": albedo, "phase": {"type": "hg", "g": g},
+            "sigma_t": {"type": "gridvolume", "data": mi.TensorXf(np.asarray(sigma_t, np.float32)),
+                        "to_world": mi.ScalarTransform4f().translate([-1, -1, -1]).scale(2)}}
+
+
+def ad_fd(scene, integ, suffix, v, h, seeds, spp=16, fd_too=True):
+    """Per seed: (AD, FD) of d(mean image)/d(params[key]) along v (FD empty unless fd_too)."""
+    params = mi.traverse(scene)
+    key = next(k for k in params.keys() if k.endswith(suffix))
+    base = np.array(params[key])
+    w = mi.TensorXf(np.full((8, 8, 3), 1 / 192, np.float32))
+    ad, fd = [], []
+    for s in seeds:
+        vals = []
+        for sign in ((1, -1) if fd_too else ()):
+            params[key] = mi.TensorXf(base + sign * h * v)
+            params.update()
+            vals.append(np.array(integ.render(scene, seed=s, spp=spp), np.float64).mean())
+        if fd_too:
+            fd.append((vals[0] - vals[1]) / (2 * h))
+        params[key] = mi.TensorXf(base)
+        dr.enable_grad(params[key])
+        params.update()
+        integ.render_backward(scene, params, w, seed=s, spp=spp)
+        ad.append(float(np.sum(np.array(dr.grad(params[key]), np.float64) * v)))
+        dr.disable_grad(params[key])
+    params[key] = mi.TensorXf(base)
+    params.update()
+    return np.array(ad), np.array(fd)

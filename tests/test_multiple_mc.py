@@ -12,60 +12,9 @@ import numpy as np
 import pytest
 import drjit as dr
 import mitsuba as mi
-from scipy.stats import norm, t as t_dist
 
 from integrators.majorant import block_max, block_ranges
-
-N_TESTS = 400
-Z_CRIT = float(norm.isf(1e-3 / N_TESTS / 2))      # 4.71
-
-
-def t_crit(n):
-    """Two-sided critical value of a t-test over n paired samples at the per-test rate."""
-    return float(t_dist.isf(1e-3 / N_TESTS / 2, n - 1))
-
-
-def _batches(scene, integrator, spp, K, seed0):
-    imgs = [np.array(mi.render(scene, integrator=integrator, spp=spp, seed=seed0 + k), np.float64)[..., :3]
-            for k in range(K)]
-    return np.stack(imgs)                      # [K, H, W, 3]
-
-
-def _z_tests(a, b, tile=8):
-    """z of image means and tile means (per channel) from per-pixel sample variances."""
-    ma, mb = a.mean(0), b.mean(0)
-    va, vb = a.var(0, ddof=1) / len(a), b.var(0, ddof=1) / len(b)
-    H, W, _ = ma.shape
-    zs = []
-    regions = [(slice(None), slice(None))] + [(slice(i, i + tile), slice(j, j + tile))
-                                               for i in range(0, H, tile) for j in range(0, W, tile)]
-    for r in regions:
-        n = ma[r].shape[0] * ma[r].shape[1]
-        d = ma[r].mean((0, 1)) - mb[r].mean((0, 1))
-        s = np.sqrt((va[r].sum((0, 1)) + vb[r].sum((0, 1))) / n ** 2)
-        zs.append(np.where(s > 0, d / np.maximum(s, 1e-30), 0.0))
-    return np.array(zs)
-
-
-def _scene(medium, size=16, sky=0.4, sun=3.0, camera=None, extra=None):
-    d = {"type": "scene",
-         "sensor": camera or {"type": "perspective", "fov": 35,
-                              "to_world": mi.ScalarTransform4f().look_at([0.3, -4.2, 1.0], [0, 0, 0], [0, 0, 1]),
-                              "film": {"type": "hdrfilm", "width": size, "height": size,
-                                       "rfilter": {"type": "box"}},
-                              "sampler": {"type": "independent"}},
-         "sky": {"type": "constant", "radiance": sky},
-         "sun": {"type": "directional", "direction": [0.4, 0.6, -1.0], "irradiance": sun}}
-    if medium is not None:
-        d["box"] = {"type": "cube", "bsdf": {"type": "null"}, "interior": medium}
-    d.update(extra or {})
-    return mi.load_dict(d)
-
-
-def _grid_medium(sigma_t, albedo=0.9, g=0.3):
-    return {"type": "heterogeneous", "scale": 1.0, "albedo": albedo, "phase": {"type": "hg", "g": g},
-            "sigma_t": {"type": "gridvolume", "data": mi.TensorXf(np.asarray(sigma_t, np.float32)),
-                        "to_world": mi.ScalarTransform4f().translate([-1, -1, -1]).scale(2)}}
+from helpers import Z_CRIT, ad_fd, hetero_medium, mc_batches, mc_scene, t_crit, z_tests
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +29,7 @@ def smoke_grid(data_dir):
 
 @pytest.fixture(scope="module")
 def smoke(smoke_grid):
-    return _scene(_grid_medium(smoke_grid, albedo=0.9, g=0.5))
+    return mc_scene(hetero_medium(smoke_grid, albedo=0.9, g=0.5))
 
 
 @pytest.fixture(scope="module")
@@ -88,23 +37,23 @@ def ct(data_dir):
     raw = np.fromfile(data_dir / "bucky_32x32x32_uint8.raw", np.uint8).reshape(32, 32, 32).astype(np.float32)
     dens = np.clip((raw - 60.0) / 140.0, 0, 1) * 12.0           # density mapping: ramp 60..200 -> 0..12
     rgb = np.stack([dens, 0.6 * dens, 0.3 * dens], -1)            # RGB extinction differing per channel
-    return _scene(_grid_medium(rgb, albedo=0.8, g=0.0))
+    return mc_scene(hetero_medium(rgb, albedo=0.8, g=0.0))
 
 
 @pytest.mark.parametrize("max_depth", [1, 2, 8, -1])
 def test_smoke_vs_volpath(smoke, max_depth):
-    ours = _batches(smoke, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": max_depth}), 32, 4, 100)
-    ref = _batches(smoke, mi.load_dict({"type": "volpath", "max_depth": max_depth}), 32, 4, 200)
-    z = _z_tests(ours, ref)
+    ours = mc_batches(smoke, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": max_depth}), 32, 4, 100)
+    ref = mc_batches(smoke, mi.load_dict({"type": "volpath", "max_depth": max_depth}), 32, 4, 200)
+    z = z_tests(ours, ref)
     assert np.all(np.isfinite(ours))
     assert np.abs(z).max() < Z_CRIT, z
 
 
 @pytest.mark.parametrize("max_depth", [1, 2, 8, -1])
 def test_ct_rgb_vs_volpath(ct, max_depth):
-    ours = _batches(ct, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": max_depth}), 32, 4, 300)
-    ref = _batches(ct, mi.load_dict({"type": "volpath", "max_depth": max_depth}), 32, 4, 400)
-    assert np.abs(_z_tests(ours, ref)).max() < Z_CRIT
+    ours = mc_batches(ct, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": max_depth}), 32, 4, 300)
+    ref = mc_batches(ct, mi.load_dict({"type": "volpath", "max_depth": max_depth}), 32, 4, 400)
+    assert np.abs(z_tests(ours, ref)).max() < Z_CRIT
 
 
 def test_camera_inside_and_two_media():
@@ -126,14 +75,14 @@ def test_camera_inside_and_two_media():
                      "type": "gridvolume", "data": mi.TensorXf(rng.uniform(0, 6, (6, 6, 6, 1)).astype(np.float32)),
                      "to_world": mi.ScalarTransform4f().translate([-0.6, -0.6, -0.6]).scale(1.2)}}}}
     scene = mi.load_dict(d)
-    ours = _batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1}), 32, 4, 500)
-    ref = _batches(scene, mi.load_dict({"type": "volpath", "max_depth": -1}), 32, 4, 600)
-    assert np.abs(_z_tests(ours, ref)).max() < Z_CRIT
+    ours = mc_batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1}), 32, 4, 500)
+    ref = mc_batches(scene, mi.load_dict({"type": "volpath", "max_depth": -1}), 32, 4, 600)
+    assert np.abs(z_tests(ours, ref)).max() < Z_CRIT
 
 
 def test_stability_dense_conservative():
     """albedo 1, tau = 200 across: finishes (Russian roulette), no NaN, bounded by the sky."""
-    scene = _scene({"type": "homogeneous", "sigma_t": 100.0, "albedo": 1.0}, size=8, sky=1.0, sun=0.0)
+    scene = mc_scene({"type": "homogeneous", "sigma_t": 100.0, "albedo": 1.0}, size=8, sky=1.0, sun=0.0)
     assert mi.load_dict({"type": "dvr_multiple_mc"}).max_depth == 0xffffffff
     img = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_multiple_mc", "rr_depth": 5}),
                              spp=4, seed=1))
@@ -143,7 +92,7 @@ def test_stability_dense_conservative():
 
 
 def test_zero_majorant_is_transparent():
-    scene = _scene(_grid_medium(np.zeros((4, 4, 4, 1))), size=8, sky=0.7, sun=1.0)
+    scene = mc_scene(hetero_medium(np.zeros((4, 4, 4, 1))), size=8, sky=0.7, sun=1.0)
     img = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_multiple_mc"}), spp=4, seed=0))
     assert np.allclose(img[..., :3], 0.7, rtol=1e-5)
 
@@ -155,12 +104,12 @@ def test_spectral_extinction_no_fireflies():
     (measured: spread 0.22x/0.93x/0.48x volpath's, max 0.78 vs volpath's 96)."""
     const = lambda rgb: np.broadcast_to(np.float32(rgb), (2, 2, 2, len(rgb))).copy()
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1})
-    rgb_scene = _scene(_grid_medium(const([2.0, 6.0, 9.0]), 0.995, 0.0), sun=0.0)
-    rgb = _batches(rgb_scene, integ, 16, 4, 1)
-    vp = _batches(rgb_scene, mi.load_dict({"type": "volpath", "max_depth": -1}), 16, 4, 1)
+    rgb_scene = mc_scene(hetero_medium(const([2.0, 6.0, 9.0]), 0.995, 0.0), sun=0.0)
+    rgb = mc_batches(rgb_scene, integ, 16, 4, 1)
+    vp = mc_batches(rgb_scene, mi.load_dict({"type": "volpath", "max_depth": -1}), 16, 4, 1)
     for c, s in enumerate([2.0, 6.0, 9.0]):
-        grey = _batches(_scene(_grid_medium(const([s]), 0.995, 0.0), sun=0.0), integ, 16, 4, 50)
-        z = _z_tests(rgb[..., c:c + 1], grey[..., :1])
+        grey = mc_batches(mc_scene(hetero_medium(const([s]), 0.995, 0.0), sun=0.0), integ, 16, 4, 50)
+        z = z_tests(rgb[..., c:c + 1], grey[..., :1])
         assert np.abs(z).max() < Z_CRIT
         assert rgb[..., c].max() < 2.0 * grey[..., 0].max()
         assert rgb[..., c].std(0).mean() <= vp[..., c].std(0).mean()
@@ -192,7 +141,6 @@ def test_block_max_is_conservative():
 def test_params_and_registration():
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 3, "majorant_resolution": 8})
     assert "max_depth = 3" in str(integ)
-    from optical_models.errors import InputError
     with pytest.raises(Exception, match="majorant_resolution"):
         mi.load_dict({"type": "dvr_multiple_mc", "majorant_resolution": 0})
 
@@ -203,7 +151,7 @@ def _grad_scene(sigma, albedo):
                        "to_world": mi.ScalarTransform4f().translate([-1, -1, -1]).scale(2)},
            "albedo": {"type": "gridvolume", "data": mi.TensorXf(albedo),
                       "to_world": mi.ScalarTransform4f().translate([-1, -1, -1]).scale(2)}}
-    return _scene(med, size=8, sky=0.5, sun=2.0)
+    return mc_scene(med, size=8, sky=0.5, sun=2.0)
 
 
 @pytest.mark.parametrize("key", ["sigma_t.data", "albedo.data"])
@@ -258,11 +206,11 @@ def test_dvr_medium_emission_matches_particle_model():
            @ mi.ScalarTransform4f().scale([0.9, 0.9, 1]),
            "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}},
            "sampler": {"type": "independent"}}
-    ours = _batches(_scene(med, sky=0.0, sun=0.0, camera=cam),
+    ours = mc_batches(mc_scene(med, sky=0.0, sun=0.0, camera=cam),
                     mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 1}), 64, 4, 7)
-    T = _batches(_scene(med, sky=1.0, sun=0.0, camera=cam), mi.load_dict({"type": "volpath", "max_depth": 1}),
+    T = mc_batches(mc_scene(med, sky=1.0, sun=0.0, camera=cam), mi.load_dict({"type": "volpath", "max_depth": 1}),
                  64, 4, 8)
-    assert np.abs(_z_tests(ours, C * (1 - T), tile=4)).max() < Z_CRIT
+    assert np.abs(z_tests(ours, C * (1 - T), tile=4)).max() < Z_CRIT
 
 
 # ---------------------------------------------------------------- the dvr medium holding grids
@@ -306,10 +254,10 @@ def test_dvr_grid_max_depth_1_vs_emission_absorption(kind, emission, albedo):
     whatever the albedo) = dvr_emission_absorption. Its linear rule at step 0.03 differs from
     step 0.015 by < 3e-5 of the image mean (measured), well below the MC standard error
     (~1e-3 of the mean); its remaining noise is the pixel footprint, batched like the MC."""
-    scene = _scene(_dvr_grid(_sigma_grid(kind), albedo, emission))
-    ours = _batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 1}), 32, 4, 700)
-    ref = _batches(scene, _linear("dvr_emission_absorption", 0.03), 16, 4, 710)
-    z = _z_tests(ours, ref)
+    scene = mc_scene(_dvr_grid(_sigma_grid(kind), albedo, emission))
+    ours = mc_batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 1}), 32, 4, 700)
+    ref = mc_batches(scene, _linear("dvr_emission_absorption", 0.03), 16, 4, 710)
+    z = z_tests(ours, ref)
     assert np.abs(z).max() < Z_CRIT, z
 
 
@@ -320,10 +268,10 @@ def test_dvr_grid_max_depth_2_vs_single_scatter(kind, albedo, emission):
     shadow feelers, linear rule, step 0.05: within 3e-4 of the mean of step 0.025, measured).
     Emission with albedo > 0 is left out: at max_depth 2 the MC (like volpath) also counts the
     medium's emission scattered once, which dvr_single_scatter's source term does not hold."""
-    scene = _scene(_dvr_grid(_sigma_grid(kind), albedo, emission))
-    ours = _batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 2}), 32, 4, 720)
-    ref = _batches(scene, _linear("dvr_single_scatter", 0.05), 16, 4, 730)
-    z = _z_tests(ours, ref)
+    scene = mc_scene(_dvr_grid(_sigma_grid(kind), albedo, emission))
+    ours = mc_batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 2}), 32, 4, 720)
+    ref = mc_batches(scene, _linear("dvr_single_scatter", 0.05), 16, 4, 730)
+    z = z_tests(ours, ref)
     assert np.abs(z).max() < Z_CRIT, z
 
 
@@ -333,10 +281,10 @@ def test_dvr_grid_vs_heterogeneous(kind, request):
     0.8, HG 0.3), multiple scattering: the two MC renders agree."""
     sigma = request.getfixturevalue("smoke_grid") if kind == "smoke" else _sigma_grid(kind)
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1})
-    ours = _batches(_scene(_dvr_grid(sigma, 0.8, False)), integ, 32, 4, 740)
-    ref = _batches(_scene(_grid_medium(sigma, albedo=0.8, g=0.3)), integ, 32, 4, 750)
+    ours = mc_batches(mc_scene(_dvr_grid(sigma, 0.8, False)), integ, 32, 4, 740)
+    ref = mc_batches(mc_scene(hetero_medium(sigma, albedo=0.8, g=0.3)), integ, 32, 4, 750)
     assert np.abs(ref.mean(0) - 0.4).max() > 0.05                    # the volume shows, not just the sky
-    z = _z_tests(ours, ref)
+    z = z_tests(ours, ref)
     assert np.abs(z).max() < Z_CRIT, z
 
 
@@ -344,32 +292,6 @@ def test_dvr_grid_vs_heterogeneous(kind, request):
 # Loss = mean of an 8x8 image. integrator.render_backward(seed=s) replays the primal's random
 # numbers, so AD and central differences rendered with the same seed s estimate the derivative
 # of the same sample of the estimator (common random numbers).
-
-def _ad_fd(scene, integ, suffix, v, h, seeds, spp=16, fd_too=True):
-    """Per seed: (AD, FD) of d(mean image)/d(params[key]) along v (FD empty unless fd_too)."""
-    params = mi.traverse(scene)
-    key = next(k for k in params.keys() if k.endswith(suffix))
-    base = np.array(params[key])
-    w = mi.TensorXf(np.full((8, 8, 3), 1 / 192, np.float32))
-    ad, fd = [], []
-    for s in seeds:
-        vals = []
-        for sign in ((1, -1) if fd_too else ()):
-            params[key] = mi.TensorXf(base + sign * h * v)
-            params.update()
-            vals.append(np.array(integ.render(scene, seed=s, spp=spp), np.float64).mean())
-        if fd_too:
-            fd.append((vals[0] - vals[1]) / (2 * h))
-        params[key] = mi.TensorXf(base)
-        dr.enable_grad(params[key])
-        params.update()
-        integ.render_backward(scene, params, w, seed=s, spp=spp)
-        ad.append(float(np.sum(np.array(dr.grad(params[key]), np.float64) * v)))
-        dr.disable_grad(params[key])
-    params[key] = mi.TensorXf(base)
-    params.update()
-    return np.array(ad), np.array(fd)
-
 
 def _pinned_sigma():
     """Random extinction with one voxel above the rest: with majorant_resolution 1 it sets the
@@ -388,9 +310,9 @@ def test_extinction_gradient_free_flight_per_seed(medium):
     FD (h = 0.03) up to O(h²) and float32 rounding: |AD - FD| <= 1e-3·|FD| (measured <= 5e-5).
     Before the adjoint fix the AD was exactly 0."""
     sigma, v = _pinned_sigma()
-    med = _dvr_grid(sigma, 0.0, False) if medium == "dvr" else _grid_medium(sigma, albedo=0.0, g=0.3)
+    med = _dvr_grid(sigma, 0.0, False) if medium == "dvr" else hetero_medium(sigma, albedo=0.0, g=0.3)
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 1, "majorant_resolution": 1})
-    ad, fd = _ad_fd(_scene(med, size=8), integ, "sigma_t.data", v, 0.03, range(3))
+    ad, fd = ad_fd(mc_scene(med, size=8), integ, "sigma_t.data", v, 0.03, range(3))
     assert np.all(np.abs(fd) > 1e-3)
     assert np.all(np.abs(ad - fd) <= 1e-3 * np.abs(fd)), (ad, fd)
 
@@ -404,17 +326,17 @@ def test_emission_grid_gradient(max_depth):
     C += 1 on the voxels x >= 5 (where the old lookup never reached): one-sample t-test at
     t_crit(16)."""
     sigma = _sigma_grid("random")
-    scene = _scene(_dvr_grid(sigma, 0.8, True), size=8)
+    scene = mc_scene(_dvr_grid(sigma, 0.8, True), size=8)
     v = np.random.default_rng(5).uniform(-1, 1, EMISSION.shape).astype(np.float32)
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": max_depth})
-    ad, fd = _ad_fd(scene, integ, "emission.data", v, 0.25, range(3))
+    ad, fd = ad_fd(scene, integ, "emission.data", v, 0.25, range(3))
     assert np.all(np.abs(fd) > 1e-3)
     assert np.all(np.abs(ad - fd) <= 1e-3 * np.abs(fd)), (ad, fd)
     if max_depth == 1:
         half = np.zeros_like(v)
         half[:, :, 5:] = 1
-        ad, _ = _ad_fd(scene, integ, "emission.data", half, 0.25, range(100, 116), spp=8, fd_too=False)
-        ref, _ = _ad_fd(scene, _linear("dvr_emission_absorption", 0.03), "emission.data", half, 0.25, [0],
+        ad, _ = ad_fd(scene, integ, "emission.data", half, 0.25, range(100, 116), spp=8, fd_too=False)
+        ref, _ = ad_fd(scene, _linear("dvr_emission_absorption", 0.03), "emission.data", half, 0.25, [0],
                         spp=64, fd_too=False)
         assert ref[0] > 0.02
         t = (ad.mean() - ref[0]) / (ad.std(ddof=1) / np.sqrt(len(ad)))
@@ -434,7 +356,7 @@ def tf_scene(data_dir):
                              field_range=(0, 255))
     med = {"type": "dvr", "field": _gv(field[..., None]), "transfer_function": tf.dumps(),
            "phase": {"type": "hg", "g": 0.3}}
-    return _scene(med, size=8)
+    return mc_scene(med, size=8)
 
 
 def test_transfer_function_emission_gradient(tf_scene):
@@ -442,7 +364,7 @@ def test_transfer_function_emission_gradient(tf_scene):
     (|AD - FD| <= 1e-3·|FD|, measured <= 1e-5)."""
     v = np.random.default_rng(6).uniform(-1, 1, (4, 3)).astype(np.float32)
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1, "majorant_resolution": 1})
-    ad, fd = _ad_fd(tf_scene, integ, "transfer_function.emission", v, 0.1, range(3))
+    ad, fd = ad_fd(tf_scene, integ, "transfer_function.emission", v, 0.1, range(3))
     assert np.all(np.abs(fd) > 1e-3)
     assert np.all(np.abs(ad - fd) <= 1e-3 * np.abs(fd)), (ad, fd)
 
@@ -454,7 +376,7 @@ def test_transfer_function_tau_gradient(tf_scene):
     v = np.zeros((4, 3), np.float32)
     v[1] = [0.9, 0.6, 0.75]
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1, "majorant_resolution": 1})
-    ad, fd = _ad_fd(tf_scene, integ, "transfer_function.tau", v, 0.2, range(16))
+    ad, fd = ad_fd(tf_scene, integ, "transfer_function.tau", v, 0.2, range(16))
     d = ad - fd
     t = d.mean() / (d.std(ddof=1) / np.sqrt(len(d)))
     assert abs(ad.mean()) > 0.02
@@ -462,152 +384,3 @@ def test_transfer_function_tau_gradient(tf_scene):
 
 
 # ---------------------------------------------------------------- scenes with surfaces
-def _surface_scene(medium, size=8, lights=("area",), extra=None):
-    """A diffuse floor, a rough-plastic wall, the lights named, ``medium`` in a null cube, ``extra`` shapes."""
-    T = mi.ScalarTransform4f
-    d = {"type": "scene",
-         "sensor": {"type": "perspective", "fov": 45,
-                    "to_world": T().look_at([0.5, -4.0, 1.6], [0, 0, 0.2], [0, 0, 1]),
-                    "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"}},
-                    "sampler": {"type": "independent"}},
-         "floor": {"type": "rectangle", "to_world": T().translate([0, 0, -1.01]).scale(3),
-                   "bsdf": {"type": "diffuse", "reflectance": 0.6}},
-         "wall": {"type": "rectangle", "to_world": T().translate([0, 1.6, 0]).rotate([1, 0, 0], 90).scale(3),
-                  "bsdf": {"type": "roughplastic", "diffuse_reflectance": {"type": "rgb", "value": [0.2, 0.5, 0.3]}}}}
-    if "area" in lights:
-        d["lamp"] = {"type": "rectangle", "to_world": T().look_at([1.2, -0.6, 1.8], [0, 0, 0], [0, 0, 1]).scale(0.5),
-                     "emitter": {"type": "area", "radiance": 12.0}}
-    if "point" in lights:
-        d["point"] = {"type": "point", "position": [-1.5, -1.2, 1.5], "intensity": 6.0}
-    if "directional" in lights:
-        d["sun"] = {"type": "directional", "direction": [0.3, 0.5, -1.0], "irradiance": 1.5}
-    if "constant" in lights:
-        d["sky"] = {"type": "constant", "radiance": 0.3}
-    if medium is not None:
-        d["box"] = {"type": "cube", "bsdf": {"type": "null"}, "interior": medium,
-                    "to_world": T().scale(0.8)}
-    d.update(extra or {})
-    return mi.load_dict(d)
-
-
-def test_point_directional_constant_lights_and_dielectric_vs_volpath():
-    """The emitters the Mitsuba suite lacks (point, directional, constant), surfaces, and a medium
-    behind a rough dielectric boundary: same image as volpath (z-tests at Z_CRIT)."""
-    med = {"type": "homogeneous", "sigma_t": 1.5, "albedo": {"type": "rgb", "value": [0.9, 0.7, 0.5]}}
-    glass = {"type": "sphere", "radius": 0.45, "to_world": mi.ScalarTransform4f().translate([-1.3, -0.6, -0.5]),
-             "bsdf": {"type": "roughdielectric", "alpha": 0.2, "int_ior": 1.33},
-             "interior": {"type": "homogeneous", "sigma_t": 3.0, "albedo": 0.8}}
-    scene = _surface_scene(med, size=12, lights=("point", "directional", "constant"), extra={"glass": glass})
-    for md in (2, 8):
-        ours = _batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": md}), 32, 4, 800 + md)
-        ref = _batches(scene, mi.load_dict({"type": "volpath", "max_depth": md}), 32, 4, 900 + md)
-        assert ours.mean() > 0.05
-        assert np.abs(_z_tests(ours, ref, tile=4)).max() < Z_CRIT
-
-
-def _scalar_ad_fd(scene, integ, suffix, h, seeds, spp):
-    """Per seed: (AD, FD) of d(mean image)/d(params[key]) for a Color3f parameter moved in all channels."""
-    params = mi.traverse(scene)
-    key = next(k for k in params.keys() if k.endswith(suffix))
-    base = type(params[key])(params[key])
-    size = scene.sensors()[0].film().size()
-    w = mi.TensorXf(np.full((size[1], size[0], 3), 1 / (3 * size[0] * size[1]), np.float32))
-    ad, fd = [], []
-    for s in seeds:
-        vals = []
-        for sign in (1, -1):
-            params[key] = base + sign * h
-            params.update()
-            vals.append(np.array(integ.render(scene, seed=s, spp=spp), np.float64).mean())
-        fd.append((vals[0] - vals[1]) / (2 * h))
-        params[key] = type(base)(base)
-        dr.enable_grad(params[key])
-        params.update()
-        integ.render_backward(scene, params, w, seed=s, spp=spp)
-        ad.append(float(np.sum(np.array(dr.grad(params[key]), np.float64))))
-        dr.disable_grad(params[key])
-    params[key] = base
-    params.update()
-    return np.array(ad), np.array(fd)
-
-
-@pytest.mark.parametrize("medium", ["homogeneous", "grid"])
-def test_extinction_gradient_with_surfaces(medium):
-    """d(mean image)/d(sigma_t) in a scene with a floor, a rough-plastic wall and an area light (the
-    medium shadows them and scatters their light): path-replay AD against central differences
-    (h = 0.15, the majorant re-derived at each FD point), two-sample z-test over 12 seeds at Z_CRIT."""
-    if medium == "homogeneous":
-        med = {"type": "homogeneous", "sigma_t": 1.2, "albedo": 0.8}
-        suffix, integ_params = "sigma_t.value.value", {}
-    else:
-        rng = np.random.default_rng(21)
-        med = _grid_medium(rng.uniform(0.5, 2.0, (4, 4, 4, 1)), albedo=0.8, g=0.2)
-        med["sigma_t"]["to_world"] = mi.ScalarTransform4f().translate([-0.8, -0.8, -0.8]).scale(1.6)
-        suffix, integ_params = "sigma_t.data", {"majorant_resolution": 1}
-    scene = _surface_scene(med)
-    integ = mi.load_dict(dict({"type": "dvr_multiple_mc", "max_depth": 6}, **integ_params))
-    if medium == "homogeneous":
-        ad, fd = _scalar_ad_fd(scene, integ, suffix, 0.15, range(12), 64)
-    else:
-        v = np.ones((4, 4, 4, 1), np.float32)
-        ad, fd = _ad_fd(scene, integ, suffix, v, 0.15, range(12), spp=64)
-    z = (ad.mean() - fd.mean()) / np.sqrt(ad.var(ddof=1) / len(ad) + fd.var(ddof=1) / len(fd))
-    assert ad.mean() < 0 and abs(ad.mean()) > 4 * ad.std(ddof=1) / np.sqrt(len(ad)), ad   # shadows darken
-    assert abs(z) < Z_CRIT, (ad, fd)
-
-
-def test_deterministic_per_seed():
-    scene = _surface_scene({"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.9}, lights=("area", "constant"))
-    integ = mi.load_dict({"type": "dvr_multiple_mc"})
-    a, b, c = (np.array(mi.render(scene, integrator=integ, spp=8, seed=s)) for s in (5, 5, 6))
-    assert np.array_equal(a, b) and not np.array_equal(a, c)
-
-
-@pytest.mark.parametrize("field,value", [("max_depth", -5), ("rr_depth", -3), ("rr_depth", 0),
-                                         ("majorant_resolution", 0), ("majorant_margin", -0.1)])
-def test_bad_parameters_refused_in_one_line(field, value):
-    with pytest.raises(Exception) as e:
-        mi.load_dict({"type": "dvr_multiple_mc", field: value})
-    msg = str(e.value).strip().splitlines()[-1]
-    assert field in msg and repr(value) in msg, msg
-
-
-def test_unknown_parameter_refused():
-    with pytest.raises(Exception, match="step_size"):
-        mi.load_dict({"type": "dvr_multiple_mc", "step_size": 0.1})
-
-
-@pytest.mark.parametrize("sigma_t", [1.0, [0.125, 0.5, 1.0]])
-def test_homogeneous_absorbing_sphere_closed_form(sigma_t):
-    """A purely absorbing homogeneous sphere (radius 1, null boundary) against a constant sky of 1,
-    seen by an orthographic camera: a pixel's expected value is the pixel-average of
-    exp(-sigma_t·2·sqrt(1 - r²)) (Max's eq4 with I0 = 1), here by a 64² sub-pixel midpoint rule.
-    Grey sigma_t (1) takes the exact free-flight sampling, RGB (2·[0.125, 0.5, 1]) the spectral
-    tracking. Every sample lies in [0, 1] per channel (0/1, or a product of null weights
-    sigma_n/mu), so its variance is at most p(1 - p): z-tests of the image mean and of the central
-    4×4 tile per channel (6 per case, within the N_TESTS budget). Measured: a reference with
-    sigma_t 10% off (grey) or 5% off (RGB) fails it."""
-    res, half, spp = 16, 1.2, 256
-    scene = mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": "dvr_multiple_mc"},
-        "sensor": {"type": "orthographic",
-                   "to_world": mi.ScalarTransform4f().look_at([0, 0, 3], [0, 0, 0], [0, 1, 0])
-                   @ mi.ScalarTransform4f().scale([half, half, 1]),
-                   "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}}},
-        "sky": {"type": "constant", "radiance": 1.0},
-        "ball": {"type": "sphere", "bsdf": {"type": "null"},
-                 "interior": {"type": "homogeneous", "albedo": 0.0, "scale": 2.0 if isinstance(sigma_t, list) else 1.0,
-                              "sigma_t": {"type": "rgb", "value": sigma_t} if isinstance(sigma_t, list) else sigma_t}}})
-    img = np.array(mi.render(scene, spp=spp, seed=3), np.float64)[..., :3]
-    sub = 64
-    u = ((np.arange(res * sub) + 0.5) / (res * sub) * 2 - 1) * half
-    r2 = u[None, :] ** 2 + u[:, None] ** 2
-    chord = 2 * np.sqrt(np.maximum(1 - r2, 0))
-    sig = np.asarray(sigma_t, np.float64) * 2 if isinstance(sigma_t, list) else np.full(3, sigma_t)
-    ref = np.exp(-chord[..., None] * sig).reshape(res, sub, res, sub, 3).mean(axis=(1, 3))
-    for sl in (np.s_[:, :], np.s_[6:10, 6:10]):
-        n = ref[sl].shape[0] * ref[sl].shape[1] * spp
-        p = ref[sl].mean(axis=(0, 1))
-        z = (img[sl].mean(axis=(0, 1)) - p) / np.sqrt(np.maximum(p * (1 - p), 1e-6) / n)
-        assert np.all(np.abs(z) < Z_CRIT), (z, p)
