@@ -127,19 +127,25 @@ def _boundary_faces(shape, spacing):
     return out
 
 
+def _face_diag(W):
+    """Per voxel, the sum of the face weights W of its six faces: the diffusion part of the diagonal."""
+    d = 0.0
+    for ax, w in zip((0, 1, 2), W):
+        w = w[0]
+        pad = [(0, 0)] * 4
+        hi, lo = list(pad), list(pad)
+        hi[ax], lo[ax] = (0, 1), (1, 0)
+        d = d + jnp.pad(w, hi) + jnp.pad(w, lo)
+    return d
+
+
 def _operator_p1(sig_a, D, spacing, shape):
     """apply(x), diagonal for P1; x [z, y, x, C]."""
     W = _face_weights(D[None], spacing)
     bc = 0.0
     for cnt, h in _boundary_faces(shape, spacing):
         bc = bc + cnt * 2 * D / (h * (h + 4 * D))        # outward Marshak flux phi_b/2 per volume
-    diag = sig_a + bc
-    for ax, w in zip((0, 1, 2), W):
-        w = w[0]
-        pad = [(0, 0)] * 4
-        hi, lo = list(pad), list(pad)
-        hi[ax], lo[ax] = (0, 1), (1, 0)
-        diag = diag + jnp.pad(w, hi) + jnp.pad(w, lo)
+    diag = sig_a + bc + _face_diag(W)
 
     def apply(x):
         return (sig_a + bc) * x[0] + _diffuse(x, W)[0]
@@ -165,17 +171,7 @@ def _operator_sp3(sig_a, sig_a2, D1, D2, spacing, shape):
         B11, B12, B22 = _marshak_sp3(D1, D2, h)         # Marshak through the half cell, per volume /h
         b11, b12, b22 = b11 + cnt * B11 / h, b12 + cnt * B12 / h, b22 + cnt * B22 / h
     m11, m12, m22 = a11 + b11, a12 + b12, a22 + b22
-
-    def face_diag(W):
-        d = 0.0
-        for ax, w in zip((0, 1, 2), W):
-            w = w[0]
-            pad = [(0, 0)] * 4
-            hi, lo = list(pad), list(pad)
-            hi[ax], lo[ax] = (0, 1), (1, 0)
-            d = d + jnp.pad(w, hi) + jnp.pad(w, lo)
-        return d
-    diag = jnp.stack([m11 + face_diag(W1), m22 + face_diag(W2)])
+    diag = jnp.stack([m11 + _face_diag(W1), m22 + _face_diag(W2)])
 
     def apply(x):
         p1, p2 = x[0], x[1]
