@@ -320,10 +320,25 @@ FUZZ_SCENE = """<scene version="3.0.0"><default name="res" value="6"/>
   </medium></shape></scene>"""
 
 
+def _main_in(tmp, argv, capsys, before):
+    """Run the CLI in process from ``tmp``: (exit code 0 or 2, non-empty stderr lines, files it added)."""
+    from optical_models.app.cli import main
+    cwd = os.getcwd()
+    os.chdir(tmp)
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    finally:
+        os.chdir(cwd)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code in (0, 2), (argv, code, err)
+    return code, err, set(os.listdir(tmp)) - before
+
+
 @FUZZ
 @given(source=SOURCE, output=OUTPUT, options=st.lists(OPTION, max_size=3))
 def test_render_command_line(tmp_path_factory, capsys, source, output, options):
-    from optical_models.app.cli import main
     from optical_models.io.imageio import read_image
     tmp = tmp_path_factory.mktemp("cli")
     (tmp / "s.xml").write_text(FUZZ_SCENE)
@@ -340,17 +355,7 @@ def test_render_command_line(tmp_path_factory, capsys, source, output, options):
         argv += ["--width", "6", "--height", "6"]   # small unless an option below overrides them
     for option in options:
         argv += [option[0]] + [str(tmp / v) if option[0] == "--transfer-function" else v for v in option[1:]]
-    cwd = os.getcwd()
-    os.chdir(tmp)
-    try:
-        code = main(argv)
-    except SystemExit as e:
-        code = e.code
-    finally:
-        os.chdir(cwd)
-    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert code in (0, 2), (argv, code, err)
-    new = set(os.listdir(tmp)) - before
+    code, err, new = _main_in(tmp, argv, capsys, before)
     if code == 2:
         event("refused")
         lines = err if "--debug" not in argv else err[-1:]
@@ -379,24 +384,13 @@ COMPARE_OPTION = st.one_of(
 @given(scene=st.sampled_from(["s.xml", "s.xml", "missing.xml", "nosensor.xml"]),
        options=st.lists(COMPARE_OPTION, max_size=3))
 def test_compare_command_line(tmp_path_factory, capsys, scene, options):
-    from optical_models.app.cli import main
     tmp = tmp_path_factory.mktemp("compare")
     (tmp / "s.xml").write_text(FUZZ_SCENE)
     (tmp / "nosensor.xml").write_text("<scene version='3.0.0'/>")
     (tmp / "sub").mkdir()
     before = set(os.listdir(tmp))
     argv = ["compare", scene, "--spp", "1", "--against-spp", "1", "-q"] + [v for option in options for v in option]
-    cwd = os.getcwd()
-    os.chdir(tmp)
-    try:
-        code = main(argv)
-    except SystemExit as e:
-        code = e.code
-    finally:
-        os.chdir(cwd)
-    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert code in (0, 2), (argv, code, err)
-    new = set(os.listdir(tmp)) - before
+    code, err, new = _main_in(tmp, argv, capsys, before)
     if code == 2:
         event("refused")
         assert len(err) == 1 and "error" in err[0], (argv, err)
