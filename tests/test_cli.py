@@ -60,19 +60,7 @@ def test_render_volume_png_and_exr(tmp_path, small_vol):
 
 
 def test_render_scene_xml_with_define_and_integrator(tmp_path):
-    xml = tmp_path / "s.xml"
-    xml.write_text("""<scene version="3.0.0">
-  <default name="res" value="8"/>
-  <integrator type="volpath"><integer name="max_depth" value="1"/></integrator>
-  <sensor type="perspective">
-    <transform name="to_world"><lookat origin="0,0,4" target="0,0,0" up="0,1,0"/></transform>
-    <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/></film>
-  </sensor>
-  <emitter type="constant"/>
-  <shape type="cube"><bsdf type="null"/>
-    <medium type="homogeneous" name="interior"><rgb name="sigma_t" value="1"/></medium>
-  </shape>
-</scene>""")
+    xml = scene_file(tmp_path)   # volpath max_depth=1, a homogeneous sigma_t = 1 cube
     out = tmp_path / "o.exr"
     proc = run_cli("render", xml, "-o", out, "-D", "res=12", "--spp", 256, "-q")
     assert proc.returncode == 0, proc.stderr
