@@ -26,7 +26,7 @@ def test_bench_tiny_run(tmp_path):
     assert data["references"]["footprint"]["noise_rel_l2"] >= 0
     assert "volpath" in data["skipped"]
     models = {s["model"] for s in data["series"]}
-    assert {"dvr_emission_absorption", "dvr_multiple_mc", "dvr_absorption", "dvr_emission"} <= models
+    assert {"dvr_emission_absorption", "dvr_multiple_mc", "dvr_absorption", "dvr_emission", "dvr_auto"} <= models
     for s in data["series"]:
         assert {"label", "model", "params", "knob", "target", "role", "points"} <= set(s)
         assert len(s["points"]) == 1
@@ -36,8 +36,13 @@ def test_bench_tiny_run(tmp_path):
     # the absorption-only rung misses all emission: a large model error
     absorption = next(s for s in data["series"] if s["model"] == "dvr_absorption")
     assert absorption["points"][0]["rel_l2"] > 0.3
+    # albedo 0: nothing scatters, so emission + absorption is the scene's exact physics and dvr_auto
+    # must pick it without a probe; its choice is recorded and shown in the summary
+    auto = next(s for s in data["series"] if s["model"] == "dvr_auto")
+    assert "chose dvr_emission_absorption" in auto["points"][0]["choice"]
     assert (tmp_path / "charts" / "bench_ct_emission.png").stat().st_size > 1000
     md = (tmp_path / "results" / "bench_summary.md").read_text()
+    assert "(chose dvr_emission_absorption)" in md
     assert md.count("| ct_emission |") == len(data["series"]) + len(data["skipped"])
     assert results[0]["scene"] == "ct_emission"
 

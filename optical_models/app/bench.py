@@ -2,15 +2,18 @@
 
 For each scene of ``optical_models.app.bench_scenes`` every applicable model is rendered with its
 accuracy knob swept (step size for the ray-march rungs, spp for the Monte Carlo
-estimators and volpath, resolution/order for the grid solvers when registered), and
-each render is scored against a converged reference of the scene's physics:
+estimators, volpath and dvr_auto, resolution/order for the grid solvers on the smoke),
+and each render is scored against a converged reference of the scene's physics:
 
     error = ||x - ref||_2 / ||ref||_2          (relative L2 over pixels and RGB, the measure
                                                 of dvr_auto's tolerance), plus RMSE, relMSE
                                                 and PSNR from optical_models.io.metrics.metrics.
 
 Times are warm: every configuration is rendered once first (scene tracing and JIT
-compilation, excluded), then timed: mi.render + dr.eval + dr.sync_thread.
+compilation, excluded), then timed: mi.render + dr.eval + dr.sync_thread. What the
+first render also pays once per scene is recorded beside: a grid solver's solve
+(``solve_s``, its iterations and convergence) and dvr_auto's probe (in
+``cold_time_s``, its choice in ``choice``).
 
 Two sampling regimes keep pixel-footprint noise (7% relative at 1 spp, 128x128) out
 of the quadrature errors:
@@ -112,6 +115,7 @@ def plan(name, h0, quick):
                           _steps(h0, (2, 1)), "point", "cheaper rung"),
                    Series("emission only", "dvr_emission", {"quadrature": "linear"}, "step_size",
                           _steps(h0, (2, 1)), "point", "cheaper rung")]
+        series.append(_auto_series(mc_spp))
         return Plan(("dvr_emission_absorption", {"quadrature": "linear", "step_size": h0 / 16, "rr_threshold": 0}),
                     {"step_size": h0 / 8},
                     ("dvr_emission_absorption", {"quadrature": "linear", "step_size": h0 / 2}, 32 if q else 256),
@@ -130,6 +134,7 @@ def plan(name, h0, quick):
                           "cheaper rung"),
                    Series("emission+absorption", "dvr_emission_absorption", {"quadrature": "linear"},
                           "step_size", _steps(h0, (1,)), "point", "cheaper rung")]
+        series.append(_auto_series(mc_spp))
         return Plan(("dvr_single_scatter", {"quadrature": "linear", "step_size": h0 / 4, "rr_threshold": 0}),
                     {"step_size": h0 / 2},
                     ("dvr_single_scatter", {"quadrature": "linear", "shadow_mode": "cache"}, 32 if q else 256),
@@ -145,11 +150,17 @@ def plan(name, h0, quick):
                          "cheaper rung"),
                   Series("emission+absorption", "dvr_emission_absorption", {"quadrature": "linear"}, "spp",
                          (1, 16) if q else (1, 4, 16), "footprint", "cheaper rung")]
-        series += _grid_solver_series(q)
+        series += _grid_solver_series(q) + [_auto_series(mc_spp)]
         return Plan(None, None, ("dvr_multiple_mc", {"max_depth": -1, "rr_depth": NO_RR}, 64 if q else 1024),
                     series, {}, checks=[("dvr_multiple_mc", {"max_depth": -1, "rr_depth": NO_RR})] +
                     ([] if q else [("dvr_multiple_mc", {"max_depth": -1})]))
     raise ValueError(name)
+
+
+def _auto_series(spp):
+    """dvr_auto at its default tolerance (1%): whichever rung it picks, rendered at ``spp``; its probe
+    is paid in the first (cold) render of each configuration, and its choice is recorded per point."""
+    return Series("dvr_auto (tolerance 1%)", "dvr_auto", {}, "spp", spp, "footprint")
 
 
 def _grid_solver_series(quick):
@@ -283,10 +294,23 @@ def run_series(scene, s, refs, log, max_points=None):
             log("  %-38s %s=%-8g FAILED: %s" % (s.label, s.knob, value, points[-1]["failed"]))
             continue
         points.append(dict({"knob": value, "spp": spp, "time_s": seconds, "time_repeats": len(times),
-                            "cold_time_s": cold}, **score(img, ref)))
+                            "cold_time_s": cold}, **score(img, ref), **_what_it_did(integ)))
         log("  %-38s %s=%-8.4g time %8.3f s  error %.3e" % (s.label, s.knob, value, seconds,
                                                             points[-1]["rel_l2"]))
     return dict({k: v for k, v in dataclasses.asdict(s).items() if k != "values"}, points=points)
+
+
+def _what_it_did(integ):
+    """A grid solver's solve (time, iterations, convergence: paid in the cold render only, the solution
+    is cached per scene) and dvr_auto's choice, for the point's record."""
+    out = {}
+    solution = getattr(integ, "solution", None)
+    if solution is not None:
+        out["solve"] = solution.summary()
+        out["solve_s"] = float(solution.solve_time)
+    if getattr(integ, "last_choice", None) is not None:
+        out["choice"] = str(integ.last_choice)
+    return out
 
 
 def bench_metadata(size, quick):

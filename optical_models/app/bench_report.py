@@ -59,10 +59,17 @@ def summary_rows(result):
 
 
 def _knob(s, q):
+    """The point's knob (and spp when fixed > 1); a grid solver's solve time, which the warm time
+    excludes (the solution is cached per scene), and dvr_auto's choice."""
     if q is None:
         return "-"
-    return ("%s=%.3g" % (s["knob"], q["knob"])) + ("" if s["knob"] == "spp" or q["spp"] == 1 else
+    text = ("%s=%.3g" % (s["knob"], q["knob"])) + ("" if s["knob"] == "spp" or q["spp"] == 1 else
                                                    ", spp=%d" % q["spp"])
+    if "solve_s" in q:
+        text += " (+ solve %.3g s)" % q["solve_s"]
+    if "choice" in q:
+        text += " (chose %s)" % q["choice"].split()[2]
+    return text
 
 
 def summary_markdown(results):
