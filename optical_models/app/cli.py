@@ -47,7 +47,7 @@ def _volume_scene(args, model):
     from optical_models.physics.transfer import TransferFunction
     from optical_models.io.volumes import load_volume
     vol = load_volume(args.volume, sizes=args.sizes, dtype=args.dtype, spacing=args.spacing,
-                      max_voxels=args.max_voxels)
+                      max_voxels=args.max_voxels, grid=args.grid)
     tf = (TransferFunction.from_json(args.transfer_function) if args.transfer_function
           else TransferFunction.for_volume(vol))
     return scene_mod.scene_for_volume(vol, transfer_function=tf, model=model,
@@ -85,7 +85,7 @@ def cmd_render(args):
     else:
         refuse("to a scene XML, only with --volume (the XML sets its film and media; use -D for its $parameters)",
                 transfer_function=args.transfer_function, width=args.width, height=args.height, sizes=args.sizes,
-                dtype=args.dtype, spacing=args.spacing, max_voxels=args.max_voxels)
+                dtype=args.dtype, spacing=args.spacing, max_voxels=args.max_voxels, grid=args.grid)
         scene = render.load_scene(args.scene, _parse_defines(args.define))
         name = args.integrator or args.model
         if name:
@@ -200,7 +200,8 @@ def build_parser():
     r = sub.add_parser("render", help="render a scene XML or a volume file")
     r.add_argument("scene", nargs="?", help="Mitsuba scene XML")
     r.add_argument("-o", "--output", required=True, help="output image (.exr linear or .png sRGB)")
-    r.add_argument("--volume", help="volume file (.vol .nrrd .nhdr .raw .npy)")
+    r.add_argument("--volume", help="volume file (.vol .nrrd .nhdr .raw .npy .vdb .nvdb)")
+    r.add_argument("--grid", metavar="NAME", help="grid of a .vdb/.nvdb volume (default: density or the only float grid)")
     r.add_argument("--transfer-function", help="transfer function JSON (with --volume)")
     r.add_argument("--model", help="model (integrator) name, see `optical-models models`")
     r.add_argument("--integrator", help="integrator plugin name (overrides the scene's)")

@@ -19,6 +19,7 @@ def add_fit_parser(subparsers):
     f = subparsers.add_parser("fit", help="fit extinction, albedo, emission or a transfer function to images")
     f.add_argument("scene", nargs="?", help="Mitsuba scene XML (its sensors view the targets)")
     f.add_argument("--volume", help="volume file: fit inside a generated scene, seen by an orbit of views")
+    f.add_argument("--grid", metavar="NAME", help="grid of a .vdb/.nvdb --volume (default: density or the only float grid)")
     f.add_argument("--transfer-function", help="TF JSON (with --volume: the volume is a field classified by it)")
     f.add_argument("--model", default=None, help="integrator that renders the targets (default: the scene's, "
                                                   "or dvr_emission_absorption with --volume)")
@@ -92,7 +93,7 @@ def _cli_scene(args):
         return scene, sensors[:n], sensors[n] if args.held_out else None, None, None
     from optical_models.physics.transfer import TransferFunction
     from optical_models.io.volumes import load_volume
-    vol = load_volume(args.volume, max_voxels=args.max_voxels)
+    vol = load_volume(args.volume, max_voxels=args.max_voxels, grid=args.grid)
     tf = (TransferFunction.from_json(args.transfer_function, args.max_tf_points) if args.transfer_function
           else None)
     model = args.model or "dvr_emission_absorption"
@@ -118,7 +119,7 @@ def cmd_fit(args):
         raise InputError("%s: --out is a file, not a folder" % out)
     if args.scene:
         refuse("to a scene XML, only with --volume", transfer_function=args.transfer_function, size=args.size,
-                max_voxels=args.max_voxels)
+                max_voxels=args.max_voxels, grid=args.grid)
     elif not args.render_targets:
         refuse("without --render-targets (the target images set the size)", size=args.size)
     if not (math.isfinite(args.tv_weight) and args.tv_weight >= 0):

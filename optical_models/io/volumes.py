@@ -132,12 +132,13 @@ def _volume(parts, path):
     return Volume(data, spacing, origin, path, dtype)
 
 
-def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", max_voxels=None):
+def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", max_voxels=None, grid=None):
     """Read a volume from .vol, .nrrd, .nhdr, .raw, .raw.gz or .npy (by extension).
 
     ``sizes`` (X, Y, Z), ``dtype`` and ``endian`` describe headerless .raw data
     only; ``spacing`` (a number or (sx, sy, sz)) overrides the file's spacing.
     ``max_voxels`` (default ``MAX_VOXELS``) is the budget of values the file may hold.
+    ``grid`` names the grid of an OpenVDB/NanoVDB file.
     """
     try:
         path = os.fsdecode(os.fspath(path))
@@ -150,6 +151,8 @@ def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", 
     if ext not in EXTENSIONS:
         hint = "; convert OpenVDB to a dense .raw or .npy first" if ext == ".vdb" else ""
         raise error(name, "extension", repr(ext), "is not one of " + " ".join(EXTENSIONS) + hint)
+    if grid is not None and ext not in (".vdb", ".nvdb"):
+        raise error(name, "grid", grid, "is only used for .vdb and .nvdb files")
     if ext not in (".raw", ".raw.gz"):
         for field, value in (("sizes", sizes), ("dtype", dtype)):
             if value is not None:
