@@ -29,7 +29,90 @@ residual so that the derivative of an evaluation replays exactly its paths.
 import numpy as np
 
 
-class SceneRenderer:
+class ImageMap:
+    """R(x) as numpy callables (``render``, ``jvp``, ``vjp``, ``jacobian``) and as one JAX function.
+
+    A subclass provides those four and ``keys``, ``image_shape`` [N, h, w, C], ``fresh_seeds``,
+    ``_next_seed``: ``SceneRenderer`` renders in this process, ``parallel.ViewPool`` splits the
+    views across Ray actors.
+    """
+
+    def seed(self):
+        s = self._next_seed
+        if self.fresh_seeds:
+            self._next_seed += self.image_shape[0]
+        return s
+
+    # -- the JAX function -----------------------------------------------------------------
+    def jax_function(self, dense=False):
+        """``f(x) -> images`` for JAX, x a dict key -> jnp array; differentiable both ways.
+
+        dense: the JVP rule renders the whole Jacobian (``jacobian``, one forward-mode
+        render per unknown) and applies it as a matrix, so JAX can batch and transpose
+        it freely (a dense Levenberg-Marquardt solve for few unknowns).
+        """
+        import jax
+        import jax.numpy as jnp
+        from jax.custom_derivatives import linear_call
+        image = jax.ShapeDtypeStruct(self.image_shape, jnp.float32)
+        seed_struct = jax.ShapeDtypeStruct((), jnp.int32)
+
+        def host_render(x):
+            seed = self.seed()
+            return self.render(_host(x), seed), np.int32(seed)
+
+        def primal(x):
+            return jax.pure_callback(host_render, (image, seed_struct), x, vmap_method="sequential")
+
+        def jvp_fn(residual, v):
+            x, seed = residual
+            return jax.pure_callback(lambda x, s, v: self.jvp(_host(x), int(s), _host(v)),
+                                     image, x, seed, v, vmap_method="sequential")
+
+        def vjp_fn(residual, w):
+            x, seed = residual
+            struct = {k: jax.ShapeDtypeStruct(np.shape(x[k]), jnp.float32) for k in x}
+            return jax.pure_callback(lambda x, s, w: self.vjp(_host(x), int(s), np.asarray(w)),
+                                     struct, x, seed, w, vmap_method="sequential")
+
+        if dense:
+            def host_linearise(x):
+                seed = self.seed()
+                x = _host(x)
+                return self.render(x, seed), self.jacobian(x, seed)
+
+            @jax.custom_jvp
+            def render_dense(x):
+                return primal(x)[0]
+
+            @render_dense.defjvp
+            def render_dense_jvp(primals, tangents):
+                (x,), (v,) = primals, tangents
+                jac = jax.ShapeDtypeStruct((sum(int(np.size(x[k])) for k in self.keys),) + self.image_shape,
+                                           jnp.float32)
+                img, J = jax.pure_callback(host_linearise, (image, jac), x, vmap_method="sequential")
+                flat = jnp.concatenate([jnp.zeros(np.size(x[k]), jnp.float32)
+                                        if type(v[k]).__name__ == "SymbolicZero" else v[k].ravel()
+                                        for k in self.keys])
+                return img, jnp.tensordot(flat, J, axes=1)
+
+            return render_dense
+
+        @jax.custom_jvp
+        def render(x):
+            return primal(x)[0]
+
+        @render.defjvp
+        def render_jvp(primals, tangents):
+            (x,), (v,) = primals, tangents
+            img, seed = primal(x)
+            v = {k: jnp.zeros_like(x[k]) if type(v[k]).__name__ == "SymbolicZero" else v[k] for k in x}
+            return img, linear_call(jvp_fn, vjp_fn, (x, seed), v)
+
+        return render
+
+
+class SceneRenderer(ImageMap):
     """Renders ``sensors`` of ``scene`` for given values of the parameters ``keys``.
 
     scene:       an ``mi.Scene``.
@@ -81,12 +164,6 @@ class SceneRenderer:
         self.params.update()
         dr.eval()
         self._current = stamp
-
-    def seed(self):
-        s = self._next_seed
-        if self.fresh_seeds:
-            self._next_seed += len(self.sensors)
-        return s
 
     # -- the map and its derivatives (numpy in, numpy out) -----------------------------------
     def render(self, values, seed):
@@ -165,75 +242,6 @@ class SceneRenderer:
     def _release(self, values):
         self._current = None
         self.set(values)
-
-    # -- the JAX function -----------------------------------------------------------------
-    def jax_function(self, dense=False):
-        """``f(x) -> images`` for JAX, x a dict key -> jnp array; differentiable both ways.
-
-        dense: the JVP rule renders the whole Jacobian (``jacobian``, one forward-mode
-        render per unknown) and applies it as a matrix, so JAX can batch and transpose
-        it freely (a dense Levenberg-Marquardt solve for few unknowns).
-        """
-        import jax
-        import jax.numpy as jnp
-        from jax.custom_derivatives import linear_call
-        image = jax.ShapeDtypeStruct(self.image_shape, jnp.float32)
-        seed_struct = jax.ShapeDtypeStruct((), jnp.int32)
-
-        def host_render(x):
-            seed = self.seed()
-            return self.render(_host(x), seed), np.int32(seed)
-
-        def primal(x):
-            return jax.pure_callback(host_render, (image, seed_struct), x, vmap_method="sequential")
-
-        def jvp_fn(residual, v):
-            x, seed = residual
-            return jax.pure_callback(lambda x, s, v: self.jvp(_host(x), int(s), _host(v)),
-                                     image, x, seed, v, vmap_method="sequential")
-
-        def vjp_fn(residual, w):
-            x, seed = residual
-            struct = {k: jax.ShapeDtypeStruct(np.shape(x[k]), jnp.float32) for k in x}
-            return jax.pure_callback(lambda x, s, w: self.vjp(_host(x), int(s), np.asarray(w)),
-                                     struct, x, seed, w, vmap_method="sequential")
-
-        if dense:
-            def host_linearise(x):
-                seed = self.seed()
-                x = _host(x)
-                return self.render(x, seed), self.jacobian(x, seed)
-
-            @jax.custom_jvp
-            def render_dense(x):
-                return primal(x)[0]
-
-            @render_dense.defjvp
-            def render_dense_jvp(primals, tangents):
-                (x,), (v,) = primals, tangents
-                jac = jax.ShapeDtypeStruct((sum(int(np.size(x[k])) for k in self.keys),) + self.image_shape,
-                                           jnp.float32)
-                img, J = jax.pure_callback(host_linearise, (image, jac), x, vmap_method="sequential")
-                flat = jnp.concatenate([jnp.zeros(np.size(x[k]), jnp.float32)
-                                        if type(v[k]).__name__ == "SymbolicZero" else v[k].ravel()
-                                        for k in self.keys])
-                return img, jnp.tensordot(flat, J, axes=1)
-
-            return render_dense
-
-        @jax.custom_jvp
-        def render(x):
-            return primal(x)[0]
-
-        @render.defjvp
-        def render_jvp(primals, tangents):
-            (x,), (v,) = primals, tangents
-            img, seed = primal(x)
-            v = {k: jnp.zeros_like(x[k]) if type(v[k]).__name__ == "SymbolicZero" else v[k] for k in x}
-            return img, linear_call(jvp_fn, vjp_fn, (x, seed), v)
-
-        return render
-
 
 def _host(tree):
     return {k: np.asarray(v, np.float32) for k, v in tree.items()}

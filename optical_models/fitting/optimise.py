@@ -81,7 +81,7 @@ class Run:
         self.stop = self.interrupted = False
         self.first_step_s, self.optimise_s, self.steps = None, 0.0, 0
         self.t0, self.level_index, self.scale, self.unit = time.perf_counter(), 0, 1.0, None
-        self.dense, self.render_shape = False, None
+        self.dense, self.render_shape, self.pooled = False, None, False
 
     def _physical(self, y):
         """Physical float32 values of the solver's unknowns y (y = z * unit, z unconstrained)."""
@@ -98,20 +98,32 @@ class Run:
         if self.best is None or entry["loss"] < self.best[0] or self.best[2] != self.level_index:
             self.best = (entry["loss"], x, self.level_index)
 
+    def _shown(self, x):
+        """The physical values as rendered (upsampled to ``render_shape`` if set)."""
+        import jax
+        return x if not self.render_shape else {
+            k: v if v.shape == tuple(self.render_shape[k]) else
+            jax.image.resize(v, tuple(self.render_shape[k]), "linear") for k, v in x.items()}
+
     def _terms(self, z, render):
         import jax
         import jax.numpy as jnp
         x = self._physical(z)
-        shown = x if not self.render_shape else {
-            k: v if v.shape == tuple(self.render_shape[k]) else
-            jax.image.resize(v, tuple(self.render_shape[k]), "linear") for k, v in x.items()}
-        diff = render(shown) - self.target
+        diff = render(self._shown(x)) - self.target
         grids = [x[k] for k in self.keys if x[k].ndim == 4]
         return x, diff, grids, jax, jnp
 
     def objective(self, z, args):
-        x, diff, grids, jax, jnp = self._terms(z, args)
-        data = jnp.mean(diff ** 2) if self.loss == "l2" else jnp.mean(jnp.abs(diff))
+        """The loss; ``args`` renders images, or (``pooled``) is the data term itself (``parallel``)."""
+        import jax
+        import jax.numpy as jnp
+        x = self._physical(z)
+        grids = [x[k] for k in self.keys if x[k].ndim == 4]
+        if self.pooled:
+            data = args(self._shown(x))
+        else:
+            diff = args(self._shown(x)) - self.target
+            data = jnp.mean(diff ** 2) if self.loss == "l2" else jnp.mean(jnp.abs(diff))
         tv = sum((total_variation(g) for g in grids), jnp.float32(0)) if self.tv_weight else jnp.float32(0)
         total = data + self.tv_weight * tv
         jax.debug.callback(self._record, total, data, x)
@@ -164,7 +176,10 @@ class Run:
         import jax
         import jax.numpy as jnp
         self.level_index = li
-        render = self.renderer.jax_function(dense=self.dense)
+        # a pool of actors sums the data term and its gradient itself (one round trip per evaluation)
+        self.pooled = optimiser != "lm" and hasattr(self.renderer, "loss_function")
+        render = (self.renderer.loss_function(self.loss) if self.pooled
+                  else self.renderer.jax_function(dense=self.dense))
         fn = self.residuals if optimiser == "lm" else self.objective
         dtype = jnp.float64 if optimiser == "lm" else jnp.float32
         z = {k: jnp.asarray(_inverse(self.kinds[k], values[k], self.positive), dtype) for k in self.keys}

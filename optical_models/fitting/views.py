@@ -1,9 +1,15 @@
 """Camera views around a volume for fitting: an orbit of training views, a held-out one, their renders.
 
 ``orbit_origin`` frames a bounding sphere at the scene's field of view (``DEFAULT_FOV``); the
-generated scenes of ``optical_models.app.scene`` place their camera with it too.
+generated scenes of ``optical_models.app.scene`` place their camera with it too. ``load_views``
+builds a scene and its sensors from what can be sent to another process (dicts, an XML path,
+sensor indices) as well as from Mitsuba objects.
 """
+import os
+
 import numpy as np
+
+from optical_models.errors import InputError
 
 DEFAULT_FOV = 30.0
 
@@ -30,19 +36,53 @@ def held_out_view(n):
 def orbit_sensors(vol, views, width, height, spp=16):
     """Perspective sensors framing ``vol``'s bounding box from each direction in ``views``."""
     import mitsuba as mi
+    return [mi.load_dict(d) for d in orbit_sensor_dicts(vol, views, width, height, spp)]
+
+
+def orbit_sensor_dicts(vol, views, width, height, spp=16):
+    """The sensors of ``orbit_sensors`` as dicts for ``mi.load_dict`` (to build them in another process)."""
+    import mitsuba as mi
     lo, hi = (np.asarray(b, float) for b in vol.bbox)
     center, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
     sensors = []
     for v in np.atleast_2d(views):
         origin = orbit_origin(center, radius, v)
         up = [0, 0, 1] if abs(v[1]) > 0.99 * np.linalg.norm(v) else [0, 1, 0]
-        sensors.append(mi.load_dict({
+        sensors.append({
             "type": "perspective", "fov": DEFAULT_FOV,
             "to_world": mi.ScalarTransform4f().look_at(origin=origin.tolist(), target=center.tolist(), up=up),
             "sampler": {"type": "independent", "sample_count": int(spp)},
             "film": {"type": "hdrfilm", "width": int(width), "height": int(height),
-                     "rfilter": {"type": "box"}, "pixel_format": "rgb"}}))
+                     "rfilter": {"type": "box"}, "pixel_format": "rgb"}})
     return sensors
+
+
+def load_views(scene, sensors=None):
+    """(``mi.Scene``, [``mi.Sensor``]) of a scene and sensors given as objects or descriptions.
+
+    scene:   an ``mi.Scene``, a scene dict or a scene XML path.
+    sensors: None (the scene's sensors) or a list whose entries are ``mi.Sensor``s,
+             sensor dicts, or indices into the scene's sensors.
+    """
+    import mitsuba as mi
+    from optical_models.io.scenes import load_scene
+    if isinstance(scene, dict):
+        scene = mi.load_dict(scene)
+    elif isinstance(scene, (str, os.PathLike)):
+        scene = load_scene(scene)
+    own = list(scene.sensors())
+    if sensors is None:
+        return scene, own
+    out = []
+    for i, s in enumerate(sensors):
+        if isinstance(s, dict):
+            s = mi.load_dict(s)
+        elif isinstance(s, (int, np.integer)) and not isinstance(s, bool):
+            if not 0 <= s < len(own):
+                raise InputError("sensors[%d]: index %d, but the scene has %d sensors" % (i, s, len(own)))
+            s = own[s]
+        out.append(s)
+    return scene, out
 
 
 def render_views(scene, sensors, integrator=None, spp=None, seed=0):
