@@ -38,13 +38,13 @@ MAX_PIXELS = 8192 * 8192    # film pixels above which a render is refused
 WARN_SECONDS = 600.0        # estimated render time above which the estimate is printed
 
 
-def check_scene(scene, where="scene", max_pixels=None):
+def check_scene(scene, where="scene", max_pixels=None, sensor=None):
     """Refuse a scene that cannot render: no sensor, an empty or huge film, bad values in Mitsuba's media."""
     import mitsuba as mi
     from optical_models.plugins.medium import DVRMedium, validate_values
-    if not scene.sensors():
+    if sensor is None and not scene.sensors():
         raise InputError("%s: the scene has no sensor (add a <sensor> with a <film>)" % where)
-    w, h = (int(n) for n in scene.sensors()[0].film().crop_size())
+    w, h = (int(n) for n in (sensor or scene.sensors()[0]).film().crop_size())
     if min(w, h) < 1:
         raise InputError("%s: film size %dx%d is empty; width and height must be >= 1" % (where, w, h))
     limit = MAX_PIXELS if max_pixels is None else max_pixels
@@ -68,14 +68,14 @@ def check_scene(scene, where="scene", max_pixels=None):
 
 
 def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_budget_s=2.0, max_hours=None,
-           max_pixels=None, where="scene"):
-    """Render the scene's first sensor; see ``_render``. An InputError raised by a plugin
+           max_pixels=None, where="scene", sensor=None):
+    """Render ``sensor`` (default: the scene's first); see ``_render``. An InputError raised by a plugin
     during rendering (wrapped by Dr.Jit's custom operation) is re-raised as itself.
     ``where`` names the scene (its file) in error messages."""
     try:
-        check_scene(scene, where, max_pixels)
+        check_scene(scene, where, max_pixels, sensor)
         return _render(scene, integrator, spp, seed, progress, pass_budget_s,
-                       MAX_RENDER_HOURS if max_hours is None else max_hours, where)
+                       MAX_RENDER_HOURS if max_hours is None else max_hours, where, sensor or scene.sensors()[0])
     except Exception as e:
         cause = _input_error_in(e)
         if cause is None or cause is e:
@@ -83,14 +83,13 @@ def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_budget_
         raise InputError(str(cause)) from None
 
 
-def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, where):
-    """Render the scene's first sensor; returns (image [h,w,C] float32, seconds).
+def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, where, sensor):
+    """Render ``sensor``; returns (image [h,w,C] float32, seconds).
 
     With a progress bar when the estimated total time exceeds a few seconds.
     """
     import drjit as dr
     import mitsuba as mi
-    sensor = scene.sensors()[0]
     if spp is not None and (isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp < 1):
         raise InputError("spp: %r is not a positive sample count" % (spp,))
     total = int(spp or sensor.sampler().sample_count())
@@ -99,12 +98,12 @@ def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, wh
                          % (where, total))
     t0 = time.perf_counter()
     first = min(total, 4)
-    acc = np.array(mi.render(scene, integrator=integrator, spp=first, seed=seed), np.float64) * first
+    acc = np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=first, seed=seed), np.float64) * first
     done = first
     if done < total:   # the first pass paid the kernel compile (and a grid solve): time a warm one
         k = min(first, total - done)
         t1 = time.perf_counter()
-        acc += np.array(mi.render(scene, integrator=integrator, spp=k, seed=seed + done), np.float64) * k
+        acc += np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=seed + done), np.float64) * k
         done, per_spp = done + k, (time.perf_counter() - t1) / k
     if done < total:
         estimate = per_spp * total
@@ -122,7 +121,7 @@ def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, wh
             bar = tqdm(total=total, initial=done, unit="spp", desc="render", leave=False)
         while done < total:
             k = min(chunk, total - done)
-            img = mi.render(scene, integrator=integrator, spp=k, seed=seed + done)
+            img = mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=seed + done)
             acc += np.array(img, np.float64) * k
             done += k
             if bar:
