@@ -28,9 +28,12 @@ task keeps its variant and its in-memory kernel cache.
 ``run_tasks(fn, tasks, workers, retries=1, ...)`` runs ``fn(**kwargs)`` for each ``name:
 kwargs`` of ``tasks``, at most ``workers`` at a time, with one aggregated tqdm bar (tasks done)
 on stderr. A task that fails is run again up to ``retries`` times, except on ``InputError``
-(bad input fails again). Each result is handed to ``on_result(name, value)`` as it arrives, so
-a later failure loses nothing (an ``InputError`` there fails that task only). Returns ``(results, failures)``: ``{name: value}`` and ``{name:
-one-line reason}``; one failed task never stops the others. Ctrl-C cancels the tasks in flight.
+(bad input fails again). Each result is handed to ``on_result(name, value)`` as it arrives
+(which may write it and return something smaller to keep, a path), so a later failure loses
+nothing; an ``InputError`` there fails that task only. Returns ``(results, failures)``:
+``{name: value or on_result's return}`` and ``{name: Failure}``, a ``Failure`` being the
+one-line reason (a ``str``) with ``bad_input`` true for an ``InputError``. One failed task
+never stops the others. Ctrl-C cancels the tasks in flight.
 """
 import contextlib
 import logging
@@ -136,11 +139,16 @@ def _run_one(fn, variant, kwargs):
     return fn(**kwargs)
 
 
-def _reason(e):
-    """One line saying why a task failed (the task's own exception, not Ray's wrapper)."""
-    cause = getattr(e, "cause", None) or e
-    text = " ".join(str(cause).split()) or type(cause).__name__
-    return text if isinstance(cause, InputError) else "%s: %s" % (type(cause).__name__, text[:300])
+class Failure(str):
+    """Why a task failed, in one line; ``bad_input`` is true when it raised ``InputError``."""
+
+    def __new__(cls, e):
+        cause = getattr(e, "cause", None) or e   # the task's own exception, not Ray's wrapper
+        text = " ".join(str(cause).split()) or type(cause).__name__
+        bad_input = isinstance(cause, InputError)
+        self = super().__new__(cls, text if bad_input else "%s: %s" % (type(cause).__name__, text[:300]))
+        self.bad_input = bad_input
+        return self
 
 
 def run_tasks(fn, tasks, workers=1, retries=1, variant=None, desc="tasks", progress=True, on_result=None):
@@ -168,15 +176,12 @@ def run_tasks(fn, tasks, workers=1, retries=1, variant=None, desc="tasks", progr
                 if tries[name] <= retries and not isinstance(cause, InputError):
                     queue.append((name, kwargs))
                     continue
-                failures[name] = _reason(e)
+                failures[name] = Failure(e)
             else:
-                results[name] = value
                 try:
-                    if on_result is not None:
-                        on_result(name, value)
+                    results[name] = value if on_result is None else on_result(name, value)
                 except InputError as e:   # e.g. its file cannot be written: that task failed, not the run
-                    del results[name]
-                    failures[name] = str(e)
+                    failures[name] = Failure(e)
             bar.update(1)
     except BaseException:
         for ref in running:

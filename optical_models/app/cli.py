@@ -18,6 +18,7 @@ volume file may hold), ``--max-tf-points`` (transfer-function control points),
 Options that do not apply to the chosen mode are refused, not ignored.
 """
 import argparse
+import os
 import pathlib
 import sys
 
@@ -42,16 +43,18 @@ def _parse_defines(items, flag="-D"):
     return out
 
 
-def _volume_scene(args, model):
-    from optical_models.app import scene as scene_mod
-    from optical_models.physics.transfer import TransferFunction
-    from optical_models.io.volumes import load_volume
-    vol = load_volume(args.volume, sizes=args.sizes, dtype=args.dtype, spacing=args.spacing,
-                      max_voxels=args.max_voxels, grid=args.grid)
-    tf = (TransferFunction.from_json(args.transfer_function) if args.transfer_function
-          else TransferFunction.for_volume(vol))
-    return scene_mod.scene_for_volume(vol, transfer_function=tf, model=model,
-                                      width=args.width or 256, height=args.height or 256, spp=args.spp)
+def _volume_spec(args, model, absolute=False):
+    from optical_models.app.batch import volume_spec
+    path = (lambda p: p and os.path.abspath(p)) if absolute else (lambda p: p)
+    return volume_spec(path(args.volume), model, path(args.transfer_function), args.width, args.height, args.spp,
+                       sizes=args.sizes, dtype=args.dtype, spacing=args.spacing, max_voxels=args.max_voxels,
+                       grid=args.grid)
+
+
+def _batch_mode(args):
+    """A batch render: an orbit, several scenes, Ray options, or ``-o`` naming a folder (``DIR/``)."""
+    return bool(args.views or args.workers or args.address or len(args.scene) > 1
+                or str(args.output).endswith(("/", os.sep)))
 
 
 def _set_budgets(args):
@@ -61,12 +64,12 @@ def _set_budgets(args):
 
 
 def cmd_render(args):
-    import mitsuba as mi
     from optical_models.io import imageio
-    from optical_models.app import render
-    out = imageio.check_output_path(args.output)
+    from optical_models.app import batch, render
+    many = _batch_mode(args)
+    out = batch.check_folder(args.output) if many else imageio.check_output_path(args.output)
     if bool(args.scene) == bool(args.volume):
-        raise InputError("render: give either SCENE.xml or --volume FILE")
+        raise InputError("render: give either SCENE.xml (one or more) or --volume FILE")
     if args.model and args.integrator:
         raise InputError("render: --model %s and --integrator %s name the same thing; give one"
                          % (args.model, args.integrator))
@@ -77,28 +80,49 @@ def cmd_render(args):
             raise InputError("-D %s: sets a $parameter of a scene XML; it does not apply with --volume" % args.define[0])
         model = args.model or args.integrator or "dvr_emission_absorption"
         render.check_integrator(model)
-        scene_dict = _volume_scene(args, model)
-        try:
-            scene = mi.load_dict(scene_dict)
-        except RuntimeError as e:
-            raise render.mitsuba_error(e, "%s: cannot build scene" % args.volume) from None
+        if many:
+            return _render_batch(args, {pathlib.Path(args.volume).stem: _volume_spec(args, model, absolute=True)},
+                                 None, out)
+        scene, _, _ = batch.build_scene(_volume_spec(args, model))
     else:
         refuse("to a scene XML, only with --volume (the XML sets its film and media; use -D for its $parameters)",
                 transfer_function=args.transfer_function, width=args.width, height=args.height, sizes=args.sizes,
                 dtype=args.dtype, spacing=args.spacing, max_voxels=args.max_voxels, grid=args.grid)
-        scene = render.load_scene(args.scene, _parse_defines(args.define))
         name = args.integrator or args.model
+        if many:
+            if name:
+                render.check_integrator(name)
+            return _render_batch(args, batch.xml_specs(args.scene), name, out)
+        scene = render.load_scene(args.scene[0], _parse_defines(args.define))
         if name:
             integrator = render.make_integrator(name)
     image, seconds = render.render(scene, integrator=integrator, spp=args.spp, progress=not args.quiet,
                                    max_hours=args.max_render_hours, max_pixels=args.max_pixels,
-                                   where=args.scene or args.volume)
+                                   where=args.scene[0] if args.scene else args.volume)
     imageio.write_image(out, image)
     used = integrator or scene.integrator()
     if getattr(used, "last_choice", None) is not None:
         print(used.last_choice)
     name = type(used).__name__ if type(used).__module__ != "mitsuba" else used.class_name()
     print("wrote %s (%dx%d, %s, %.2f s)" % (out, image.shape[1], image.shape[0], name, seconds))
+    return 0
+
+
+def _render_batch(args, scenes, integrator, folder):
+    """Every task of ``scenes`` (x the -D sweep x the --views orbit) on Ray into ``folder``; see app/batch.py."""
+    import mitsuba as mi
+    from optical_models.app import batch
+    budgets = dict(max_hours=args.max_render_hours, max_pixels=args.max_pixels, max_tf_points=args.max_tf_points)
+    tasks = batch.plan(scenes, _parse_defines(args.define), args.views, integrator, args.spp, budgets)
+    folder = batch.output_folder(folder)
+    written, failures, seconds = batch.run(tasks, folder, args.workers or 1, args.address,
+                                           progress=not args.quiet, variant=mi.variant())
+    for name, why in failures.items():
+        print("optical-models: error: %s: %s" % (name, why), file=sys.stderr)
+    print("wrote %d of %d images to %s (%d worker%s, %.1f s)" % (len(written), len(tasks), folder, args.workers or 1,
+                                                               "" if (args.workers or 1) == 1 else "s", seconds))
+    if failures:
+        return 2 if all(f.bad_input for f in failures.values()) else 1
     return 0
 
 
@@ -198,8 +222,9 @@ def build_parser():
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("render", help="render a scene XML or a volume file")
-    r.add_argument("scene", nargs="?", help="Mitsuba scene XML")
-    r.add_argument("-o", "--output", required=True, help="output image (.exr linear or .png sRGB)")
+    r.add_argument("scene", nargs="*", help="Mitsuba scene XML (several: a batch render)")
+    r.add_argument("-o", "--output", required=True,
+                   help="output image (.exr linear or .png sRGB), or a folder DIR/ for a batch render")
     r.add_argument("--volume", help="volume file (.vol .nrrd .nhdr .raw .npy .vdb .nvdb)")
     r.add_argument("--grid", metavar="NAME", help="grid of a .vdb/.nvdb volume (default: density or the only float grid)")
     r.add_argument("--transfer-function", help="transfer function JSON (with --volume)")
@@ -214,7 +239,14 @@ def build_parser():
     r.add_argument("--max-voxels", type=count, default=None, metavar="N",
                    help="values a volume file may hold (default 2^27)")
     _add_budgets(r)
-    r.add_argument("-D", "--define", action="append", metavar="NAME=VALUE", help="scene parameter")
+    r.add_argument("-D", "--define", action="append", metavar="NAME=VALUE",
+                   help="scene parameter; in a batch render NAME=V1,V2,... sweeps it")
+    r.add_argument("--views", type=count, default=None, metavar="N",
+                   help="batch: an orbit of N views, DIR/view_000.exr ...")
+    r.add_argument("--workers", type=count, default=None, metavar="W",
+                   help="batch: Ray workers rendering at once (default 1), each on its share of the cores")
+    r.add_argument("--address", default=None, metavar="HOST:PORT",
+                   help="batch: the Ray cluster to join (`ray start --head`; default: a local Ray)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_render)
 
