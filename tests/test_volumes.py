@@ -2,9 +2,10 @@
 
 Oracles: the data README's table (sizes, type, spacing, range), pynrrd's own reader, the raw bytes
 via numpy, and Mitsuba (mi.VolumeGrid.write for the .vol byte layout, gridvolume for reading).
-Formats no shipped file has (gzip-encoded raw, attached float32 NRRD, .vdb) are written here in
+Formats no shipped file has (gzip-encoded raw, attached float32 NRRD) are written here in
 tmp_path. All checks are deterministic; float tolerances are float32 rounding of the .vol bbox
-(rtol 1e-6). A .vdb is not read (no OpenVDB reader); it must be refused with a hint.
+(rtol 1e-6). OpenVDB files are tested in test_vdb.py; NanoVDB is not read and must be refused with a
+hint.
 """
 import errno
 import gzip
@@ -132,9 +133,9 @@ def test_smoke_raw_with_given_layout(loaded):
     np.testing.assert_array_equal(vol.data, loaded(SMOKE).data)   # same as inferred from the name
 
 
-def test_vdb_is_refused_with_a_hint(tmp_path):
-    path = write(tmp_path, "smoke.vdb", b" BDV\x00\x00\x00\x00" + bytes(64))   # OpenVDB's magic number
-    expect_error(lambda: om.load_volume(path), "smoke.vdb", "extension", "OpenVDB")
+def test_nanovdb_is_refused_with_a_hint(tmp_path):
+    path = write(tmp_path, "smoke.nvdb", b"NanoVDB0" + bytes(64))   # NanoVDB's magic number
+    expect_error(lambda: om.load_volume(path), "smoke.nvdb", "extension", "convert it to .vdb")
 
 
 def test_vol_round_trip_real_volume(loaded, tmp_path):

@@ -1,5 +1,5 @@
-"""What a fit leaves in its output folder: fitted grids (.vol), the fitted transfer function,
-fit.json and loss.json, the loss curve (loss.png) and fitted-vs-target renders."""
+"""What a fit leaves in its output folder: fitted grids (.vol and OpenVDB .vdb), the fitted transfer
+function, fit.json and loss.json, the loss curve (loss.png) and fitted-vs-target renders."""
 import json
 
 import numpy as np
@@ -8,7 +8,7 @@ from optical_models.fitting.fit import load_targets
 
 
 def write_outputs(out, result, scene, vol, tf, target_paths):
-    """Fitted grids (.vol), TF JSON, fit.json, loss.png and fitted-vs-target renders in ``out``."""
+    """Fitted grids (.vol, .vdb), TF JSON, fit.json, loss.png and fitted-vs-target renders in ``out``."""
     from optical_models.io import imageio
     from optical_models.io.files import atomic_write_text
     from optical_models.io.volumes import Volume, save_volume
@@ -17,10 +17,12 @@ def write_outputs(out, result, scene, vol, tf, target_paths):
     scalars, written = {}, []
     for key, value in result.values.items():
         if value.ndim == 4:
-            name = "fitted_%s.vol" % key.split(".")[-2 if key.endswith(".data") else -1]
+            name = "fitted_%s" % key.split(".")[-2 if key.endswith(".data") else -1]
             spacing = (np.asarray(hi) - np.asarray(lo)) / np.asarray(value.shape[2::-1])
-            save_volume(out / name, Volume(value, spacing=tuple(spacing), origin=tuple(lo)))
-            written.append(name)
+            fitted = Volume(value, spacing=tuple(spacing), origin=tuple(lo))
+            for ext in (".vol", ".vdb") if value.shape[3] == 1 else (".vol",):   # a .vdb holds one channel
+                save_volume(out / (name + ext), fitted)
+                written.append(name + ext)
         else:
             scalars[key] = value.tolist()
     tf_keys = {k.rsplit(".", 1)[1]: v for k, v in result.values.items() if ".transfer_function." in k}

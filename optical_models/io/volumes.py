@@ -1,4 +1,4 @@
-"""Read and write volumes: Mitsuba .vol, NRRD (.nrrd / detached .nhdr), raw, numpy.
+"""Read and write volumes: Mitsuba .vol, NRRD (.nrrd / detached .nhdr), raw, numpy, OpenVDB (.vdb).
 
 A `Volume` is a grid of voxels *as cells*: N voxels of spacing s span N*s, and
 voxel (i, j, k) covers origin + [i, i+1] x [j, j+1] x [k, k+1] * spacing. That is
@@ -13,8 +13,8 @@ Conventions of every reader:
   ``spacing=`` argument of `load_volume` overrides it.
 - ``origin`` (x, y, z) is the world position of the bounding box's minimum
   corner: a .vol file's bbox minimum; for NRRD, ``space origin`` (the centre of
-  the first sample) minus half a voxel; otherwise the volume is centred on the
-  world origin. NRRD orientation (signs and rotations of ``space directions``)
+  the first sample) minus half a voxel; for OpenVDB, the grid's transform (`vdb`);
+  otherwise the volume is centred on the world origin. NRRD orientation (signs and rotations of ``space directions``)
   is not applied: file axes are world x, y, z.
 - A ``.raw`` file has no header: pass ``sizes=(X, Y, Z)`` and ``dtype``, or name
   it like ``bucky_32x32x32_uint8.raw`` (``_XxYxZ_dtype`` before ``.raw``) and
@@ -22,8 +22,11 @@ Conventions of every reader:
 - Mitsuba's gridvolume ignores the bbox stored in a .vol file; `to_mitsuba`
   passes the placement as ``to_world`` instead.
 
+- A ``.vdb`` file gives one float grid (``grid=``, default "density" or its only
+  float grid), its active bounding box made dense (`vdb`). NanoVDB (.nvdb) is not
+  read: convert it to .vdb (OpenVDB's ``nanovdb_convert``).
+
 Bad input raises `optical_models.errors.InputError` naming file, field and value.
-OpenVDB (.vdb) is not read: convert it to a dense .raw or .npy first.
 
 Budgets (voxel count, file size, regular files only): `volume_formats`.
 """
@@ -35,6 +38,7 @@ import numpy as np
 
 from optical_models.errors import InputError
 from optical_models.io.files import atomic_write
+from optical_models.io.vdb import read_vdb, write_vdb
 from optical_models.io.volume_formats import (EXTENSIONS, MAX_VOXELS, check_spacing, error, read_npy, read_nrrd,
                                              read_raw, read_vol, write_vol)
 
@@ -133,12 +137,12 @@ def _volume(parts, path):
 
 
 def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", max_voxels=None, grid=None):
-    """Read a volume from .vol, .nrrd, .nhdr, .raw, .raw.gz or .npy (by extension).
+    """Read a volume from .vol, .nrrd, .nhdr, .raw, .raw.gz, .npy or .vdb (by extension).
 
     ``sizes`` (X, Y, Z), ``dtype`` and ``endian`` describe headerless .raw data
     only; ``spacing`` (a number or (sx, sy, sz)) overrides the file's spacing.
     ``max_voxels`` (default ``MAX_VOXELS``) is the budget of values the file may hold.
-    ``grid`` names the grid of an OpenVDB/NanoVDB file.
+    ``grid`` names the grid of an OpenVDB file.
     """
     try:
         path = os.fsdecode(os.fspath(path))
@@ -148,11 +152,12 @@ def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", 
     max_voxels = MAX_VOXELS if max_voxels is None else max_voxels
     if isinstance(max_voxels, bool) or not isinstance(max_voxels, (int, np.integer)) or max_voxels < 1:
         raise error(name, "max_voxels", max_voxels, "is not a positive integer")
-    if ext not in EXTENSIONS:
-        hint = "; convert OpenVDB to a dense .raw or .npy first" if ext == ".vdb" else ""
-        raise error(name, "extension", repr(ext), "is not one of " + " ".join(EXTENSIONS) + hint)
-    if grid is not None and ext not in (".vdb", ".nvdb"):
-        raise error(name, "grid", grid, "is only used for .vdb and .nvdb files")
+    if ext == ".nvdb":
+        raise error(name, "extension", repr(ext), "(NanoVDB) is not read: convert it to .vdb (nanovdb_convert)")
+    if ext not in EXTENSIONS + (".vdb",):
+        raise error(name, "extension", repr(ext), "is not one of " + " ".join(EXTENSIONS + (".vdb",)))
+    if grid is not None and ext != ".vdb":
+        raise error(name, "grid", grid, "is only used for .vdb files")
     if ext not in (".raw", ".raw.gz"):
         for field, value in (("sizes", sizes), ("dtype", dtype)):
             if value is not None:
@@ -161,22 +166,24 @@ def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", 
         return _volume(read_nrrd(name, path, spacing, max_voxels), path)
     if ext == ".vol":
         vol = _volume(read_vol(name, path, max_voxels), path)
+    elif ext == ".vdb":
+        vol = _volume(read_vdb(name, path, grid, max_voxels), path)
     elif ext == ".npy":
         vol = _volume(read_npy(name, path, max_voxels), path)
     else:
         vol = _volume(read_raw(name, path, sizes, dtype, endian, ext == ".raw.gz", max_voxels), path)
     if spacing is None:
         return vol
-    origin = vol.origin if ext == ".vol" else None
+    origin = vol.origin if ext in (".vol", ".vdb") else None
     return dataclasses.replace(vol, spacing=check_spacing(name, spacing), origin=origin)
 
 
 def save_volume(path, vol):
-    """Write ``vol`` as Mitsuba .vol (data, channels, bbox) or .npy (data only), atomically."""
+    """Write ``vol`` as Mitsuba .vol (data, channels, bbox), .npy (data only) or OpenVDB .vdb, atomically."""
     path = os.fspath(path)
     name, ext = os.path.basename(path), _extension(path)
-    if ext not in (".vol", ".npy"):
-        raise error(name, "extension", repr(ext), "is not .vol or .npy")
+    if ext not in (".vol", ".npy", ".vdb"):
+        raise error(name, "extension", repr(ext), "is not .vol, .npy or .vdb")
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise error(name, "path", path, "is in a folder that does not exist")
@@ -184,11 +191,14 @@ def save_volume(path, vol):
         with open(tmp, "wb") as f:
             if ext == ".vol":
                 write_vol(f, vol)
+            elif ext == ".vdb":
+                write_vdb(f, vol)
             else:
                 np.save(f, vol.data)
 
     def verify(tmp):   # the header reads back and the size is the header's
-        back = read_vol(name, str(tmp), vol.data.size)[0] if ext == ".vol" else np.load(tmp, mmap_mode="r")
+        back = (read_vol(name, str(tmp), vol.data.size)[0] if ext == ".vol" else
+                read_vdb(name, str(tmp), None, vol.data.size)[0] if ext == ".vdb" else np.load(tmp, mmap_mode="r"))
         if back.shape[:3] != vol.data.shape[:3] or back.size != vol.data.size:
             raise ValueError("shape %s read back, not %s" % (back.data.shape, vol.data.shape))
     atomic_write(path, write, verify)
