@@ -34,11 +34,16 @@ offset, so more spp average both the pixel footprint and the step positions).
 
 Lit scenes (single scattering, volpath max_depth=2) have no medium emission
 (volpath has none) and no background emitter (the light only). volpath is
-measured at VOLPATH_SPP; its 1024-spp error is extrapolated from a log-log fit
-over them when 1024 is not measured (too slow here), its 1024-spp time is
-linear in spp from the largest run. Each of our series (one configuration,
-several spp) is interpolated in log-log (error vs time) at volpath-1024's
-error; the ratio is that time over volpath-1024's time.
+measured at VOLPATH_SPP; the equal-error target is its error at the largest
+spp it was measured at (nothing extrapolated: the target's time and error are
+that render's). Each of our series (one configuration, several spp) is
+interpolated in log-log (error vs time) between two of its measured points at
+that error; the ratio is that time over volpath's measured time. The log-log
+slope of volpath's error against spp is reported beside it (-0.5 for an
+unbiased estimator against a good reference).
+
+Also, the light cache's cost per sample: at equal spp and step, the time of
+exact shadow feelers over the time of the cached transmittance, per spp.
 
 Also: dvr_emission_absorption on the 128³ hydrogen atom at 256² (target
 <= 0.5 s warm) and the adjoint's peak RSS for 64 vs 1024 steps. Writes
@@ -63,7 +68,6 @@ SS_SERIES = {   # (shadow_mode, voxel/step, cache_resolution (0: the grid's)) ->
     "neghip": {("cache", 2, 0): (1, 4, 16, 64), ("cache", 2, 128): (4, 16, 64), ("exact", 1, 0): (1, 4, 16),
                ("exact", 2, 0): (1, 4)},
     "smoke": {("cache", 2, 0): (1, 4, 16, 64), ("exact", 1, 0): (1, 4, 16), ("exact", 2, 0): (1, 4)}}
-TARGET_SPP = 1024
 SIZE = 256
 
 
@@ -211,19 +215,15 @@ def loglog_fit(x, y):
 
 
 def equal_error(volpath_rows, ours_rows):
-    """volpath's error at TARGET_SPP (measured or fitted) and each of our series' time at that error."""
+    """volpath's error at its largest measured spp (the target) and each of our series' time at that error."""
     vp = sorted(volpath_rows, key=lambda r: r["spp"])
     spp = np.array([r["spp"] for r in vp], float)
     err = np.array([r["error"] for r in vp])
-    a, b = loglog_fit(spp, err)
-    measured = [r for r in vp if r["spp"] == TARGET_SPP]
-    e_target = measured[0]["error"] if measured else float(np.exp(a + b * np.log(TARGET_SPP)))
-    t_target = measured[0]["time_s"] if measured else vp[-1]["time_s"] / vp[-1]["spp"] * TARGET_SPP
-    out = {"volpath_spp_measured": spp.tolist(), "volpath_loglog_slope": b,
-           "volpath_%d_error" % TARGET_SPP: e_target, "volpath_%d_time_s" % TARGET_SPP: t_target,
-           "volpath_%d_extrapolated" % TARGET_SPP: not measured,
-           "volpath_%d_error_if_slope_-0.5" % TARGET_SPP: float(err[-1] * (spp[-1] / TARGET_SPP) ** 0.5),
-           "series": {}}
+    _, slope = loglog_fit(spp, err)
+    e_target, t_target = vp[-1]["error"], vp[-1]["time_s"]
+    out = {"volpath_spp_measured": spp.tolist(), "volpath_loglog_slope": slope,
+           "volpath_target_spp": int(vp[-1]["spp"]), "volpath_target_error": e_target,
+           "volpath_target_time_s": t_target, "series": {}}
     series = {}
     for r in ours_rows:
         series.setdefault(r["series"], []).append(r)
@@ -240,6 +240,18 @@ def equal_error(volpath_rows, ours_rows):
                     break
         out["series"][key] = {"time_s_at_volpath_error": t_hit, "how": how,
                               "time_ratio_ours_over_volpath": t_hit / t_target if t_hit else None}
+    return out
+
+
+def cache_speedup(rows):
+    """Exact shadow feelers' time over the light cache's at equal step and spp (h/2, every spp both ran):
+    per image (``time_s``, the cache's sweep included) and per sample (``render_s``, the sweep excluded)."""
+    def times(mode, key):
+        return {r["spp"]: r[key] for r in rows if r.get("series") == "dvr_single_scatter %s h/2" % mode}
+    out = {}
+    for what, key in (("per_image", "time_s"), ("per_sample", "render_s")):
+        exact, cache = times("exact", key), times("cache", key)
+        out[what] = {str(n): exact[n] / cache[n] for n in sorted(set(exact) & set(cache))}
     return out
 
 
@@ -277,6 +289,7 @@ def bench_volume(name, sc):
                                                    [r for r in sel("dvr_absorption") if "series" in r]),
              "single_scatter_vs_volpath2": equal_error(sel("volpath max_depth=2"),
                                                        [r for r in sel("dvr_single_scatter") if "series" in r])}
+    equal["cache_speedup_at_equal_spp"] = cache_speedup(rows)
     return rows, equal, {"absorption": ref_abs.info, "single_scatter": ref_ss.info}
 
 
@@ -307,12 +320,10 @@ def chart(rows, equal, refs, out_dir):
             vp = sorted((r for r in rows if r["volume"] == vol and r["integrator"] == vp_name), key=lambda r: r["spp"])
             ax.loglog([r["time_s"] for r in vp], [r["error"] for r in vp], "ks-", label=vp_name + " (spp %s)"
                       % ",".join(str(r["spp"]) for r in vp))
-            t1024, e1024 = e["volpath_%d_time_s" % TARGET_SPP], e["volpath_%d_error" % TARGET_SPP]
-            ax.loglog([vp[-1]["time_s"], t1024], [vp[-1]["error"], e1024], "k:")
-            ax.loglog([t1024], [e1024], "kX", ms=10, label="volpath %d spp%s" % (
-                TARGET_SPP, " (extrapolated, slope %.2f)" % e["volpath_loglog_slope"]
-                if e["volpath_%d_extrapolated" % TARGET_SPP] else ""))
-            ax.axhline(e1024, color="k", lw=0.5)
+            ax.loglog([e["volpath_target_time_s"]], [e["volpath_target_error"]], "kX", ms=10,
+                      label="target: volpath %d spp (measured; slope %.2f)" % (e["volpath_target_spp"],
+                                                                             e["volpath_loglog_slope"]))
+            ax.axhline(e["volpath_target_error"], color="k", lw=0.5)
             for (label, s), marker in zip(e["series"].items(), "o^vD<>"):
                 pts = [(r["time_s"], max(r["error"], 1e-7)) for r in sorted(rows, key=lambda r: r["spp"])
                    if r["volume"] == vol and r.get("series") == label]
@@ -341,11 +352,14 @@ def print_table(rows, equal, refs, t128, mem):
             print("reference %s %s: %s" % (vol, k, {a: (round(b, 7) if isinstance(b, float) else b)
                                                     for a, b in v.items()}))
     for vol, e in equal.items():
+        print("%s light cache speed-up at equal spp (exact / cache time, h/2) by spp: %s" % (
+            vol, {w: {k: round(v, 2) for k, v in d.items()} for w, d in e["cache_speedup_at_equal_spp"].items()}))
         for key, v in e.items():
-            print("%s %s: volpath-%d error %.3e in %.1f s (%s, log-log slope %.2f; slope -0.5 would give %.3e)" % (
-                vol, key, TARGET_SPP, v["volpath_%d_error" % TARGET_SPP], v["volpath_%d_time_s" % TARGET_SPP],
-                "extrapolated" if v["volpath_%d_extrapolated" % TARGET_SPP] else "measured",
-                v["volpath_loglog_slope"], v["volpath_%d_error_if_slope_-0.5" % TARGET_SPP]))
+            if key == "cache_speedup_at_equal_spp":
+                continue
+            print("%s %s: volpath-%d error %.3e in %.1f s (measured; log-log slope %.2f)" % (
+                vol, key, v["volpath_target_spp"], v["volpath_target_error"], v["volpath_target_time_s"],
+                v["volpath_loglog_slope"]))
             for label, s in v["series"].items():
                 print("    %-36s time %s -> ratio ours/volpath %s (%s)" % (
                     label, "%.3f s" % s["time_s_at_volpath_error"] if s["time_s_at_volpath_error"] else "-",

@@ -59,7 +59,7 @@ ERROR = ("relative L2 error ||x - ref|| / ||ref|| over all pixels and RGB channe
          "psnr_db from optical_models.io.metrics.metrics")
 GRID_SOLVERS = {"dvr_zonal": ("resolution", (8, 16, 32)),
                 "dvr_discrete_ordinates": ("order", (2, 4, 8)),
-                "dvr_pn": ("order", (1, 3, 5))}
+                "dvr_pn": ("order", (1, 3))}          # P1 and SP3: the orders dvr_pn has
 
 
 @dataclasses.dataclass
