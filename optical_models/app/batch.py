@@ -175,11 +175,13 @@ def output_folder(path):
 
 
 def run(tasks, folder, workers=1, address=None, progress=True, variant=None):
-    """Render ``tasks`` on Ray into ``folder/NAME.exr``; returns ({name: path}, {name: Failure}, seconds)."""
+    """Render ``tasks`` on Ray into ``folder/NAME.exr`` (made once Ray runs); returns
+    ({name: path}, {name: Failure}, seconds)."""
     from optical_models import cluster
     from optical_models.io.imageio import write_image
     t0 = time.perf_counter()
     cluster.start(address)
+    folder = output_folder(folder)
 
     def write(name, image):
         return write_image(pathlib.Path(folder) / (name + ".exr"), image)

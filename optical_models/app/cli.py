@@ -114,7 +114,6 @@ def _render_batch(args, scenes, integrator, folder):
     from optical_models.app import batch
     budgets = dict(max_hours=args.max_render_hours, max_pixels=args.max_pixels, max_tf_points=args.max_tf_points)
     tasks = batch.plan(scenes, _parse_defines(args.define), args.views, integrator, args.spp, budgets)
-    folder = batch.output_folder(folder)
     written, failures, seconds = batch.run(tasks, folder, args.workers or 1, args.address,
                                            progress=not args.quiet, variant=mi.variant())
     for name, why in failures.items():
