@@ -51,6 +51,7 @@ benchmarks/results/ladder.json and benchmarks/charts/ladder.png (another
 ``--size``, a quick check of the script: /tmp/ladder_N/ instead).
 """
 import argparse
+import os
 import pathlib
 import time
 
@@ -377,7 +378,7 @@ def main():
     SIZE = parser.parse_args().size
     import optical_models as om
     om.use()
-    t0 = time.time()
+    t0, load_start = time.time(), list(os.getloadavg())
     sc = scenes()
     rows, equal, refs = [], {}, {}
     for name in ("neghip", "smoke"):
@@ -387,7 +388,7 @@ def main():
         print("%s done at %.0f s" % (name, time.time() - t0), flush=True)
     t128 = target_128()
     mem = memory()
-    result = {"image": [SIZE, SIZE],
+    result = {"image": [SIZE, SIZE], "loadavg_start": load_start,
               "timing": "warm: a first render with another instance of the same configuration (tracing + "
                         "kernel compilation) is excluded; the timed render uses a fresh instance, so the "
                         "light cache's sweep and tracing are included, as is dr.sync_thread. The 2 cores "
