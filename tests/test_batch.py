@@ -115,18 +115,20 @@ def test_tasks_are_retried_except_on_bad_input(tmp_path, ray_running):
     from optical_models.errors import InputError
 
     def flaky(path, fails, bad=False):   # nested: Ray pickles it by value (workers cannot import tests/)
-        """Fails its first ``fails`` runs (counted in a file); returns how many runs it took."""
+        """Fails its first ``fails`` runs (counted in a file); returns the runs it took and Dr.Jit's threads."""
+        import drjit as dr
         with open(path, "a") as f:
             f.write("x")
         runs = len(pathlib.Path(path).read_text())
         if runs <= fails:
             raise (InputError if bad else RuntimeError)("flaky run %d" % runs)
-        return runs
+        return runs, dr.thread_count()
     results, failures = cluster.run_tasks(flaky, {"once": dict(path=str(tmp_path / "once"), fails=1),
                                                   "twice": dict(path=str(tmp_path / "twice"), fails=2),
                                                   "input": dict(path=str(tmp_path / "input"), fails=1, bad=True)},
                                           workers=2, retries=1, progress=False)
-    assert results == {"once": 2}, failures
+    share = max(1, int(cluster.cpus() / 2))   # each of 2 workers: its half of the cores (1 thread on 2 cores)
+    assert results == {"once": (2, share)}, failures
     assert not failures["twice"].bad_input and failures["twice"] == "RuntimeError: flaky run 2"
     assert failures["input"].bad_input and failures["input"] == "flaky run 1"
     assert (tmp_path / "input").read_text() == "x"   # bad input is not run again

@@ -2,6 +2,8 @@
 
     optical-models render SCENE.xml -o OUT.exr|OUT.png [--integrator NAME] [--spp N] [-D name=value ...]
     optical-models render --volume FILE [--transfer-function TF.json] [--model NAME] -o OUT.png
+    optical-models render (SCENE.xml ... | --volume FILE) [--views N] [-D name=v1,v2,...] [--workers W]
+                          [--address HOST:PORT] -o DIR/     (a batch render on Ray, see app/batch.py)
     optical-models compare SCENE.xml --against volpath [-A max_depth=2] [-o REPORT.png] [--ladder]
     optical-models fit ...     (see `optical-models fit --help`)
     optical-models bench [--quick]   (speed against accuracy for every model; writes benchmarks/)
