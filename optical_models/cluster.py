@@ -19,7 +19,7 @@ are swallowed. An address where no Ray answers is an ``InputError`` in one line 
 connection probe (``ray.init`` itself would retry for minutes).
 
 ``worker_options(workers)`` are the Ray options of one of ``workers`` workers: its share of the
-cluster's CPUs (a whole number above one CPU, a fraction below). ``worker_setup(variant)``,
+cluster's CPUs (a whole number above one CPU, a fraction below; at most one node's CPUs). ``worker_setup(variant)``,
 called in the worker process before any Mitsuba work, does what ``om.use()`` does there (sets
 the variant and registers the project's plugins) and sets Dr.Jit's thread count to the CPUs
 Ray assigned to the worker. It is idempotent, so a worker process that Ray reuses for the next
@@ -111,8 +111,11 @@ def cpus():
 
 
 def worker_options(workers):
-    """Ray options (``num_cpus``) of one of ``workers`` workers sharing the cluster's CPUs."""
-    share = cpus() / max(1, int(workers))
+    """Ray options (``num_cpus``) of one of ``workers`` workers sharing the cluster's CPUs, at most
+    the CPUs of its largest node (a larger share could never be scheduled)."""
+    import ray
+    largest = max([n["Resources"].get("CPU", 0) for n in ray.nodes() if n.get("Alive")] or [1])
+    share = min(cpus() / max(1, int(workers)), max(1.0, largest))
     return {"num_cpus": float(int(share)) if share >= 1 else share}
 
 

@@ -95,10 +95,12 @@ def render_task(scene, view=None, integrator=None, spp=None, budgets=None):
         _built.update(key=key, scene=built, box=box, where=where)
     try:
         sensor = _orbit_sensor(_built["scene"], _built["box"], view, _built["where"]) if view is not None else None
-        image, _ = render.render(_built["scene"], integrator=render.make_integrator(integrator) if integrator else None,
-                                 spp=spp, seed=0, progress=False, pass_budget_s=math.inf, sensor=sensor,
-                                 where=_built["where"], max_hours=budgets.get("max_hours"),
-                                 max_pixels=budgets.get("max_pixels"))
+        integrators = _built.setdefault("integrators", {})   # kept with the scene (a grid solver keeps its solve)
+        if integrator and integrator not in integrators:
+            integrators[integrator] = render.make_integrator(integrator)
+        image, _ = render.render(_built["scene"], integrator=integrators.get(integrator), spp=spp, seed=0,
+                                 progress=False, pass_budget_s=math.inf, sensor=sensor, where=_built["where"],
+                                 max_hours=budgets.get("max_hours"), max_pixels=budgets.get("max_pixels"))
     except BaseException:
         _built.clear()   # a retry builds the scene again
         raise
