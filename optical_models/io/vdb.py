@@ -314,7 +314,7 @@ def write_vdb(f, vol, grid="density", half=False):
     order = np.lexsort((np.ravel_multi_index(tuple((leaves >> 3 & 15).T), (16,) * 3),
                         np.ravel_multi_index(tuple(lower.T), (32,) * 3), upper[:, 2], upper[:, 1], upper[:, 0]))
     leaves, upper = leaves[order], upper[order]
-    data = np.pad(vol.data.transpose(2, 1, 0), [(0, -n % 8) for n in sizes])   # [x, y, z], whole leaves
+    data = np.pad(vol.data.reshape(vol.data.shape[:3]).transpose(2, 1, 0), [(0, -n % 8) for n in sizes])   # [x, y, z]
     active = np.pad(np.ones(tuple(sizes), bool), [(0, -n % 8) for n in sizes])
     masks, buffers = [], []
     for x, y, z in leaves:

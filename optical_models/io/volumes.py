@@ -198,7 +198,8 @@ def save_volume(path, vol):
 
     def verify(tmp):   # the header reads back and the size is the header's
         back = (read_vol(name, str(tmp), vol.data.size)[0] if ext == ".vol" else
-                read_vdb(name, str(tmp), None, vol.data.size)[0] if ext == ".vdb" else np.load(tmp, mmap_mode="r"))
+                read_vdb(name, str(tmp), None, int(np.prod(np.add(vol.sizes, 7))))[0] if ext == ".vdb" else
+                np.load(tmp, mmap_mode="r"))   # (a .vdb holds whole 8^3 leaves)
         if back.shape[:3] != vol.data.shape[:3] or back.size != vol.data.size:
             raise ValueError("shape %s read back, not %s" % (back.data.shape, vol.data.shape))
     atomic_write(path, write, verify)
