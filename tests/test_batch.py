@@ -146,3 +146,20 @@ def test_an_address_where_no_ray_answers_is_one_line_and_exit_2(tmp_path):
     assert proc.returncode == 2 and len(lines) == 1, (proc.returncode, proc.stderr)
     assert "--address 127.0.0.1:%d: no Ray cluster answers there" % port in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+def test_names_of_a_two_parameter_sweep_an_orbit_of_two_scenes_and_collisions():
+    from optical_models.app import batch
+    sweep = batch.plan({"s": {"xml": "/x/s.xml"}}, {"sigma": "0.5,2", "g": "0,0.5", "res": "16"})
+    assert list(sweep) == ["sigma-0.5_g-0", "sigma-0.5_g-0.5", "sigma-2_g-0", "sigma-2_g-0.5"]
+    assert sweep["sigma-2_g-0.5"]["scene"]["defines"] == {"sigma": "2", "g": "0.5", "res": "16"}
+    orbit = batch.plan({"a": {"xml": "/a.xml"}, "b": {"xml": "/b.xml"}}, {}, views=2)
+    assert list(orbit) == ["a_view_000", "a_view_001", "b_view_000", "b_view_001"]
+    assert orbit["a_view_001"]["view"] == orbit["b_view_001"]["view"] != orbit["a_view_000"]["view"]
+    assert list(batch.plan({"s": {"xml": "/s.xml"}}, {"path": "a/b,a_b"})) == ["000_path-a_b", "001_path-a_b"]
+
+
+def test_a_batch_render_into_an_image_name_is_refused_before_any_work(tmp_path, capfd):
+    code, out, err = cli(capfd, "render", scene(tmp_path, "s.xml"), "--views", 2, "-o", tmp_path / "out.exr")
+    assert code == 2 and len(err) == 1 and "out.exr: a batch render" in err[0] and "give -o DIR/" in err[0], err
+    assert sorted(os.listdir(tmp_path)) == ["s.xml"]
