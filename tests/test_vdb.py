@@ -2,13 +2,15 @@
 
 Oracles, independent of the reader under test: tinyvdb (PyPI) reads the files `write_vdb` makes (its
 dense copy and transform; these files stay under its 64-leaves-per-node limit) and writes files of its
-own (`replace_grid_from_sparse`, every compression) that the reader must decode; the data README's
-dense copy of ``shared/data/smoke.vdb``, written by another program, must match that file exactly.
+own (`replace_grid_from_sparse`, every compression) that the reader must decode; a file written by
+OpenVDB 10 itself (tests/data/openvdb, tiles, half floats, blosc) whose contents are known in closed form;
+the data README's dense copy of ``shared/data/smoke.vdb``, made by another program, must match exactly.
 Multi-grid files, other maps and broken files are made from written ones by editing their bytes.
 All checks are deterministic.
 """
 import io
 import os
+import pathlib
 import struct
 import time
 
@@ -44,12 +46,13 @@ def refused(path, *fragments, **kw):
 
 
 def tinyvdb_dense(path, sizes):
-    """(name, active voxel count, active bbox, dense copy [z, y, x], transform) as tinyvdb reads them."""
+    """(name metadata, active voxel count, active bbox, dense copy [z, y, x], transform) as tinyvdb reads them."""
     with tinyvdb.open(str(path)) as f:      # (its objects die with the file: copy everything out)
         f.read_grids()
         g = f.grid(0)
         dense = np.frombuffer(g.materialize_dense((0, 0, 0), tuple(sizes)), np.float32).copy()
-        return g.name, g.active_voxel_count(), g.active_bbox(), dense.reshape(tuple(sizes)[::-1]), g.transform
+        dense = dense.reshape(tuple(sizes)[::-1])
+        return g.metadata["name"], g.active_voxel_count(), g.active_bbox(), dense, g.transform
 
 
 @pytest.mark.parametrize("half", [False, True])
@@ -63,11 +66,30 @@ def test_written_file_reads_back_and_tinyvdb_agrees(tmp_path, half):
     assert vol.spacing == (0.5, 0.25, 2.0) and vol.origin == (1.0, -2.0, 3.0)
     assert vol.dtype == ("float16" if half else "float32")
     name, count, bbox, dense, transform = tinyvdb_dense(path, (20, 17, 9))
-    assert name == "density" and count == data.size and bbox == ((0, 0, 0), (24, 24, 16))
+    assert name == "density"                       # OpenVDB takes a grid's name from its metadata
+    assert count == data.size and bbox == ((0, 0, 0), (24, 24, 16))
     np.testing.assert_array_equal(dense, stored)
     # world = scale * index + translation at voxel centres: voxel (0, 0, 0) is centred half a voxel in
     np.testing.assert_allclose(transform["scale"], (0.5, 0.25, 2.0))
     np.testing.assert_allclose(transform["translation"], (1.25, -1.875, 4.0))
+
+
+def test_openvdb_written_file_with_tiles_and_half_floats():
+    path = pathlib.Path(__file__).parent / "data" / "openvdb" / "openvdb_tiles.vdb"
+    expect = np.zeros((50, 48, 61), np.float32)              # index box (-20, -7, -9) - (40, 40, 40), [z, y, x]
+    lo = np.array((-20, -7, -9))
+    expect[16 + 9:41 + 9, 16 + 7:41 + 7, 16 + 20:41 + 20] = 0.75   # fill((16,)*3, (40,)*3), pruned to tiles
+    for value, p in zip((1.5, 3.0, 4.5), [(3, 4, 5), (10, -7, 2), (-20, 30, -9)]):
+        x, y, z = np.array(p) - lo
+        expect[z, y, x] = value
+    for grid in (None, "density_half"):                     # "density" by default
+        vol = om.load_volume(path, grid=grid)
+        np.testing.assert_array_equal(vol.data, expect)
+        assert vol.dtype == ("float16" if grid else "float32")
+        np.testing.assert_allclose(vol.spacing, 0.2)
+        np.testing.assert_allclose(vol.origin, 0.2 * (lo - 0.5))
+    np.testing.assert_array_equal(om.load_volume(path, grid="temperature").data, [[[9.0]]])
+    refused(path, "grid vel", "not a float grid", grid="vel")
 
 
 def test_save_volume_writes_vdb_atomically(tmp_path):

@@ -21,7 +21,9 @@ versions, trees or grid types, rotated maps, instanced grids, and a box or leaf 
 ``max_voxels`` budget, checked before any leaf is decompressed or the dense grid allocated.
 
 Writing (`write_vdb`): one float grid (``half=True``: stored as half floats), every voxel of the box
-active, zip-compressed, background 0, the layout OpenVDB writes.
+active, zip-compressed, background 0, the grid's name in its metadata (where OpenVDB looks for it).
+OpenVDB 10.0.1 (Debian's python3-openvdb, checked by hand) reads such files back exactly, and reads the
+files in tests/data/openvdb, which it wrote, exactly as this reader does.
 """
 import struct
 import uuid
@@ -331,7 +333,8 @@ def write_vdb(f, vol, grid="density", half=False):
     translation = np.asarray(vol.origin) + 0.5 * s   # the centre of voxel (0, 0, 0)
     transform = (_string("UniformScaleTranslateMap" if np.all(s == s[0]) else "ScaleTranslateMap")
                  + struct.pack("<18d", *translation, *s, *s, *1 / s, *1 / s ** 2, *0.5 / s))
-    meta = _meta([("class", "string", b"fog volume"), ("file_bbox_min", "vec3i", struct.pack("<3i", 0, 0, 0)),
+    meta = _meta([("class", "string", b"fog volume"), ("name", "string", grid.encode()),
+                  ("file_bbox_min", "vec3i", struct.pack("<3i", 0, 0, 0)),
                   ("file_bbox_max", "vec3i", struct.pack("<3i", *(sizes - 1))),
                   ("file_voxel_count", "int64", struct.pack("<q", int(sizes.prod()))),
                   ("is_saved_as_half_float", "bool", bytes([half]))])
