@@ -40,7 +40,6 @@ ZIP, ACTIVE_MASK, BLOSC = 1, 2, 4        # OpenVDB's compression flags
 _ALL_VALUES = 6                          # per-node metadata: every value stored, no mask
 _MAPS = {"TranslationMap": 3, "ScaleMap": 15, "UniformScaleMap": 15, "ScaleTranslateMap": 18,
          "UniformScaleTranslateMap": 18, "AffineMap": 16}   # doubles after the map's name
-_LEAF = np.stack(np.unravel_index(np.arange(512), (8, 8, 8)), axis=1)   # leaf offset -> (x, y, z), x slowest
 
 
 class _Cursor:
@@ -72,7 +71,7 @@ class _Cursor:
 
 
 def _descriptors(c):
-    """[(grid name, type name, grid position)] after the file header."""
+    """[(grid name, type name, instance parent, grid position)] from the file header."""
     magic, version = c.unpack("qI")
     if magic != MAGIC:
         raise error(c.name, "magic", "0x%x" % (magic & 0xFFFFFFFFFFFFFFFF), "is not OpenVDB's 0x%x" % MAGIC)
@@ -167,6 +166,8 @@ def _stored(c, n, compression, half):
 def _values(c, mask, compression, half, background):
     """One node's values (OpenVDB's readCompressedValues), the unsaved inactive ones restored."""
     meta = c.unpack("b")[0]
+    if not 0 <= meta <= _ALL_VALUES:
+        raise error(c.name, "data", "node metadata %d" % meta, "at byte %d is not 0-6" % (c.pos - 1))
     inactive = [background if meta == 0 else -background, background]
     if meta in (2, 4, 5):
         inactive[0] = c.unpack("f")[0]
@@ -241,7 +242,7 @@ def read_vdb(name, path, grid, max_voxels):
     c.metadata()
     scale, translation = _transform(c, grid)
     background, origins, topology_masks, tiles = _topology(c, compression, half)
-    check_count(name, "grid %s leaves" % grid, (len(origins), 512), max_voxels)
+    check_count(name, "grid %s leaves x 512 values" % grid, (len(origins), 512), max_voxels)
     masks = np.unpackbits(np.frombuffer(b"".join(topology_masks), np.uint8), bitorder="little")
     masks = masks.reshape(-1, 512).astype(bool)
     lo, hi = _box(name, grid, origins, masks, tiles, max_voxels)
