@@ -347,6 +347,7 @@ def test_api_arguments_are_input_errors():
                         (lambda: TF([[0, 1], [2, 3]], 1.0), r"field 'x': shape \(2, 2\); need a non-empty 1-D"),
                         (lambda: TF(None, 1.0), "field 'x': None is not a number"),
                         (lambda: TF([0, 1], 1.0, field_range=(0, 1, 2)), "field 'field_range'"),
+                        (lambda: TF([0, 0], [1.0, 2.0]), r"points\[1\].x': 0.0 is not greater than the previous"),
                         (lambda: TF(np.arange(5000.0), 1.0), "5000 control points, over the budget of 4096"),
                         (lambda: TF.preset("../presets/bucky"), "preset '../presets/bucky' is not a preset name"),
                         (lambda: TF.preset("/etc/passwd"), "is not a preset name")):

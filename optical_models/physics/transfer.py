@@ -149,18 +149,20 @@ class TransferFunction:
     # ------------------------------------------------------------------ validation
     def _validate(self):
         src, x = self._source, self.x
+        for k, xk in enumerate(x.tolist()):   # the positions first: the default field_range comes from them
+            f = "points[%d].x" % k
+            if not math.isfinite(xk):
+                raise InputError("%s: %r is not finite" % (_where(src, f), xk))
+            if k and not (xk > x[k - 1] and np.float32(xk) > np.float32(x[k - 1])):
+                raise InputError("%s: %r is not greater than the previous position %r (positions must be "
+                                 "strictly increasing, also in float32)" % (_where(src, f), xk, float(x[k - 1])))
         lo, hi = self.field_range
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise InputError("%s: [%r, %r] must be finite with lo < hi" % (_where(src, "field_range"), lo, hi))
         for k, xk in enumerate(x.tolist()):
-            f = "points[%d].x" % k
-            if not math.isfinite(xk):
-                raise InputError("%s: %r is not finite" % (_where(src, f), xk))
             if not lo <= xk <= hi:
-                raise InputError("%s: %r lies outside field_range [%r, %r]" % (_where(src, f), xk, lo, hi))
-            if k and not (xk > x[k - 1] and np.float32(xk) > np.float32(x[k - 1])):
-                raise InputError("%s: %r is not greater than the previous position %r (positions must be "
-                                 "strictly increasing, also in float32)" % (_where(src, f), xk, float(x[k - 1])))
+                raise InputError("%s: %r lies outside field_range [%r, %r]"
+                                 % (_where(src, "points[%d].x" % k), xk, lo, hi))
         for key, arr, lo_v, hi_v in (("tau", self._tau, 0.0, MAX_VALUE), ("albedo", self._albedo, 0.0, 1.0),
                                      ("emission", self._emission, 0.0, MAX_VALUE)):
             bad = ~np.isfinite(arr) | (arr < lo_v) | (arr > hi_v)
