@@ -336,6 +336,10 @@ def test_scene_errors_keep_their_cause(tmp_path, capsys):
     refused(capsys, "compare", xml, "-A", "max_depth", fragments=("-A 'max_depth'",))
     (tmp_path / "vdir").mkdir()
     refused(capsys, "render", "--volume", str(tmp_path / "vdir") + "/", "-o", out, fragments=("vdir",))
+    fine = scene_file(tmp_path, "fine.xml", body=(SCENE_OK % ("", HOMOGENEOUS)).replace(
+        '<integrator type="volpath"><integer name="max_depth" value="1"/></integrator>',
+        '<integrator type="dvr_absorption"><float name="step_size" value="1e-12"/></integrator>'))
+    refused(capsys, "render", fine, "-o", out, fragments=("fine.xml: ", "step_size': 1e-12", "max_steps"))   # at render time
     assert not out.exists()
 
 

@@ -78,9 +78,14 @@ def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_budget_
                        MAX_RENDER_HOURS if max_hours is None else max_hours, where, sensor or scene.sensors()[0])
     except Exception as e:
         cause = _input_error_in(e)
-        if cause is None or cause is e:
+        if cause is None:
             raise
-        raise InputError(str(cause)) from None
+        text = str(cause)   # a plugin's refusal during rendering names the plugin; the scene's file too
+        if where not in text:
+            raise InputError("%s: %s" % (where, text)) from None
+        if cause is e:
+            raise
+        raise InputError(text) from None
 
 
 def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, where, sensor):
