@@ -14,7 +14,6 @@ differentiates them (path replay, constant memory), forward and backward.
 Mitsuba's homogeneous/heterogeneous media work everywhere (C = 0). Spectral
 variants are refused (the media adapter reads RGB/mono coefficients).
 """
-import math
 
 import drjit as dr
 import mitsuba as mi
@@ -25,7 +24,7 @@ from . import media as _media
 from . import surfaces as _surfaces
 from . import terms as _terms
 from .light_cache import LightCache
-from .params import register_integrator
+from .params import read_bool, read_choice, read_number, register_integrator
 
 SHADOW_MODES = ("exact", "cache")
 MAX_STEPS = 1_000_000              # default bound on march steps per ray and medium
@@ -35,41 +34,6 @@ MAX_CACHE_RESOLUTION = 256         # light cache: 256³ nodes = 201 MB per light
 def _grad_enabled(params):
     values = [params[k] for k in params.keys()] if hasattr(params, "keys") else list(params)
     return [v for v in values if dr.is_array_v(v) and dr.grad_enabled(v)]
-
-
-def read_number(props, plugin, field, default, kind=float, lo=None, hi=None, open_lo=False, hint=""):
-    """props[field] as a finite ``kind`` in [lo, hi] (or (lo, hi] with ``open_lo``), else one-line InputError."""
-    value = props.get(field, default)
-    try:
-        x = kind(value)
-        ok = math.isfinite(x) and (kind is float or float(value) == x)
-    except (TypeError, ValueError, OverflowError):
-        ok = False
-    if ok and lo is not None:
-        ok = x > lo if open_lo else x >= lo
-    if ok and hi is not None:
-        ok = x <= hi
-    if not ok:
-        what = "an integer" if kind is int else "a finite number"
-        rng = ("%s%s" % ("> " if open_lo else ">= ", lo)) if lo is not None else ""
-        rng += (" and " if rng else "") + ("<= %s" % hi) if hi is not None else ""
-        raise InputError("integrator %s: field '%s': %r must be %s%s%s"
-                         % (plugin, field, value, what, " " + rng if rng else "", hint))
-    return x
-
-
-def read_bool(props, plugin, field, default):
-    value = props.get(field, default)
-    if not isinstance(value, bool):
-        raise InputError("integrator %s: field '%s': %r must be a boolean (true or false)" % (plugin, field, value))
-    return value
-
-
-def read_choice(props, plugin, field, default, choices):
-    value = props.get(field, default)
-    if value not in choices:
-        raise InputError("integrator %s: field '%s': %r is not one of %s" % (plugin, field, value, ", ".join(choices)))
-    return value
 
 
 COMMON_ROWS = """\
@@ -147,10 +111,12 @@ class DVRIntegrator(mi.ad.integrators.common.RBIntegrator):
         """The transmittance marcher of this rung's shadow feelers (surfaces and medium light)."""
         return _march.Marcher(scene, end="transmittance", attenuate=self.attenuate, **self.marcher_args())
 
-    def check_steps(self, marcher):
-        """Refuse a step_size that would need more than ``max_steps`` steps through a medium."""
-        for medium, h in zip(marcher.media, marcher.steps):
-            diagonal = float(dr.norm(_media.medium_bbox(marcher.scene, medium).extents()))
+    def check_steps(self, scene):
+        """Refuse a step_size that would need more than ``max_steps`` steps through a medium
+        (before any march is built: a grid solve's source marches shadow feelers too)."""
+        for medium in _media.scene_media(scene):
+            h = self.step_size or _march.default_step(scene, medium)
+            diagonal = float(dr.norm(_media.medium_bbox(scene, medium).extents()))
             if diagonal / h > self.max_steps:
                 raise InputError("integrator %s: field 'step_size': %g needs %.3g steps across a medium's "
                                  "%.3g-unit bbox, above max_steps=%d (raise max_steps to allow it)"
@@ -158,12 +124,12 @@ class DVRIntegrator(mi.ad.integrators.common.RBIntegrator):
 
     def marcher(self, scene):
         if self._cache[0] is not scene:
+            self.check_steps(scene)
             lit = None
             if self.surfaces == "lit":
                 lit = _surfaces.SurfaceLight(self.shadow_marcher(scene))
             m = _march.Marcher(scene, source=self.source(scene), attenuate=self.attenuate, lit=lit,
                                **self.marcher_args())
-            self.check_steps(m)
             self._cache = (scene, m)
         return self._cache[1]
     def sample(self, mode, scene, sampler, ray, δL, state_in, active, **kwargs):

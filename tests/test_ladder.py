@@ -330,6 +330,8 @@ def construct(name, **values):
     ("step_size", float("inf"), "'step_size': inf must be"),
     ("step_size", "abc", "'step_size': 'abc' must be"),
     ("step_size", -0.1, "'step_size': -0.1 must be"),
+    ("step_size", True, "'step_size': True must be a finite number"),     # not taken as 1
+    ("max_steps", "100", "'max_steps': '100' must be an integer"),        # a string is not converted
     ("rr_threshold", -1.0, "'rr_threshold': -1.0 must be a finite number >= 0 and <= 0.999"),
     ("rr_threshold", float("nan"), "'rr_threshold': nan must be"),
     ("cache_resolution", -4, "'cache_resolution': -4 must be an integer >= 0 and <= 256"),
@@ -380,5 +382,8 @@ def test_tiny_step_refused_with_its_bound():
         in refusal_of(box_scene(ladder("dvr_absorption", step_size=1e-12), dvr(TAU)))
     assert "above max_steps=100 " in refusal_of(box_scene(ladder("dvr_absorption", step_size=0.01, max_steps=100),
                                                           dvr(TAU)))
+    light = {"type": "directional", "direction": [0, -1, 0]}   # zonal's solve marched shadow feelers first: a hang
+    assert "above max_steps=1000000" in refusal_of(box_scene({"type": "dvr_zonal", "step_size": 1e-12}, dvr(TAU),
+                                                             light=light))
     img = render(box_scene(ladder("dvr_absorption", step_size=0.01, max_steps=400), dvr(TAU)))
     np.testing.assert_allclose(img, ref.beer_lambert(I0, TAU, D), rtol=2e-5)
