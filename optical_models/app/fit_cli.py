@@ -11,7 +11,7 @@ from optical_models.app.arguments import count, positive, refuse
 from optical_models.errors import InputError
 from optical_models.fitting.fit import LM_DENSE_MAX, LM_SOLVERS, LOSSES, OPTIMISERS, PARAMETERISATIONS, fit
 from optical_models.fitting.outputs import write_outputs
-from optical_models.fitting.views import held_out_view, orbit_sensors, orbit_views, render_views
+from optical_models.fitting.views import held_out_view, load_views, orbit_sensor_dicts, orbit_views, render_views
 
 
 def add_fit_parser(subparsers):
@@ -52,6 +52,10 @@ def add_fit_parser(subparsers):
                    help="values the --volume file may hold (default 2^27)")
     f.add_argument("--max-tf-points", type=count, default=None, metavar="N",
                    help="transfer-function control points allowed (default 4096)")
+    f.add_argument("--workers", type=count, default=None, metavar="W",
+                   help="split the views across W Ray actors (data-parallel fit; default: one process)")
+    f.add_argument("--address", default=None, metavar="ADDR",
+                   help="with --workers: the Ray cluster to run on (e.g. ray://head:10001; default: a local Ray)")
     f.add_argument("-o", "--out", required=True, help="output folder")
     f.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_fit)
@@ -72,8 +76,11 @@ def _parse_init(items):
 
 
 def _cli_scene(args):
-    """(scene, training sensors, held-out sensor or None, volume or None, TF or None)."""
-    import mitsuba as mi
+    """(scene, training sensors, held-out sensor or None, volume or None, TF or None, described).
+
+    described: the scene and training sensors as --workers sends them to other processes
+    (the XML path and sensor indices, or the generated scene dict and sensor dicts).
+    """
     from optical_models.io.scenes import load_scene
     from optical_models.app.scene import scene_for_volume
     if bool(args.scene) == bool(args.volume):
@@ -90,7 +97,8 @@ def _cli_scene(args):
         if len(sensors) != need:
             raise InputError("%s: %d sensors but %d target images%s (one target per sensor)"
                              % (args.scene, len(sensors), n, " + 1 held-out" if args.held_out else ""))
-        return scene, sensors[:n], sensors[n] if args.held_out else None, None, None
+        described = (str(pathlib.Path(args.scene).resolve()), list(range(n)))
+        return scene, sensors[:n], sensors[n] if args.held_out else None, None, None, described
     from optical_models.physics.transfer import TransferFunction
     from optical_models.io.volumes import load_volume
     vol = load_volume(args.volume, max_voxels=args.max_voxels, grid=args.grid)
@@ -100,16 +108,19 @@ def _cli_scene(args):
     from optical_models.io.scenes import check_integrator
     check_integrator(model)
     ip = {"max_depth": -1} if model == "dvr_multiple_mc" else None
-    scene = mi.load_dict(scene_for_volume(vol, transfer_function=tf, model=model,
-                                          width=8, height=8, spp=args.spp, integrator_params=ip))
+    scene_dict = scene_for_volume(vol, transfer_function=tf, model=model,
+                                  width=8, height=8, spp=args.spp, integrator_params=ip)
     from optical_models.io.imageio import read_image
     if args.render_targets:
         n, width, height = args.render_targets, args.size or 64, args.size or 64
     else:
         height, width = read_image(args.targets[0]).shape[:2]
-    sensors = orbit_sensors(vol, orbit_views(n), width, height, args.spp)
-    held = orbit_sensors(vol, held_out_view(n), width, height, args.spp)[0]
-    return scene, sensors, held if (args.held_out or args.render_targets) else None, vol, tf
+    sensor_dicts = orbit_sensor_dicts(vol, orbit_views(n), width, height, args.spp)
+    scene, sensors = load_views(scene_dict, sensor_dicts + orbit_sensor_dicts(vol, held_out_view(n), width,
+                                                                              height, args.spp))
+    held = sensors.pop()
+    return (scene, sensors, held if (args.held_out or args.render_targets) else None, vol, tf,
+            (scene_dict, sensor_dicts))
 
 
 def cmd_fit(args):
@@ -122,24 +133,28 @@ def cmd_fit(args):
                 max_voxels=args.max_voxels, grid=args.grid)
     elif not args.render_targets:
         refuse("without --render-targets (the target images set the size)", size=args.size)
+    if not args.workers:
+        refuse("without --workers", address=args.address)
+    if args.render_targets:
+        refuse("to --render-targets (use render --workers for batches of views)", workers=args.workers)
     if not (math.isfinite(args.tv_weight) and args.tv_weight >= 0):
         raise InputError("--tv-weight %r: must be finite and >= 0" % args.tv_weight)
     init = _parse_init(args.init)
     unknown = set(init) - set(args.fit)
     if unknown:
         raise InputError("--init %s: not one of the fitted parameters (%s)" % (sorted(unknown)[0], " ".join(args.fit)))
-    scene, sensors, held, vol, tf = _cli_scene(args)
+    scene, sensors, held, vol, tf, described = _cli_scene(args)
     created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
-        return _run(args, out, init, scene, sensors, held, vol, tf)
+        return _run(args, out, init, scene, sensors, held, vol, tf, described)
     except BaseException:
         if created and out.is_dir() and not any(out.iterdir()):
             out.rmdir()
         raise
 
 
-def _run(args, out, init, scene, sensors, held, vol, tf):
+def _run(args, out, init, scene, sensors, held, vol, tf, described):
     from optical_models.io import imageio
     imageio.check_output_path(out / "held_out.exr")   # a writable folder, before any render
     model = args.model if args.scene else (args.model or "dvr_emission_absorption")
@@ -153,11 +168,14 @@ def _run(args, out, init, scene, sensors, held, vol, tf):
             imageio.write_image(out / "held_out.exr", images[-1])
         print("wrote %d target views%s to %s" % (len(sensors), " + held_out.exr" if held else "", out))
         return 0
-    result = fit(scene, args.targets, sensors, params={name: init.get(name) for name in args.fit},
+    # --workers: the actors build the scene and their views from the descriptions themselves
+    fit_scene, fit_sensors = described if args.workers else (scene, sensors)
+    result = fit(fit_scene, args.targets, fit_sensors, params={name: init.get(name) for name in args.fit},
                  model=model, loss=args.loss, optimiser=args.optimiser, parameterisation=args.parameterisation,
                  coarse_to_fine=args.coarse_to_fine, tv_weight=args.tv_weight, max_steps=args.steps,
                  spp=args.spp, learning_rate=args.lr, held_out=(held, args.held_out) if held else None,
-                 time_budget_s=args.time_budget, progress=not args.quiet, lm_solver=args.lm_solver)
+                 time_budget_s=args.time_budget, progress=not args.quiet, lm_solver=args.lm_solver,
+                 workers=args.workers, address=args.address)
     write_outputs(out, result, scene, vol, tf, args.targets)
     score = (", held-out PSNR %.2f dB" % result.held_out["psnr_db"]) if result.held_out else ""
     print("%s: loss %.4g -> %.4g in %d steps (%s, %.1f s), training PSNR %.2f dB%s; wrote %s"

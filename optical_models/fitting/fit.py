@@ -25,6 +25,7 @@ This module checks the inputs and drives the levels; the objective and the solve
 in ``optimise``, camera views in ``views``, the output folder in ``outputs``, and the
 command line in ``optical_models.app.fit_cli``.
 """
+import contextlib
 import dataclasses
 import os
 import time
@@ -126,7 +127,8 @@ def load_targets(targets):
     return arrays, names
 
 
-def _integrator(scene, model):
+def differentiable_integrator(scene, model):
+    """The integrator ``model`` names (or is; default the scene's); refused unless it has adjoints."""
     from optical_models.io.scenes import make_integrator
     integrator = make_integrator(model) if isinstance(model, str) else (model or scene.integrator())
     # Mitsuba's Python AD integrators (path replay) derive from ADIntegrator; the class is
@@ -159,12 +161,13 @@ def resample(x, shape):
 def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimiser=None,
         parameterisation="log", coarse_to_fine=None, tv_weight=0.0, max_steps=50, spp=None,
         learning_rate=0.05, held_out=None, time_budget_s=None, progress=True, seed=0,
-        cg_steps=None, eval_spp=None, lm_solver=None, render_full_grid=False):
+        cg_steps=None, eval_spp=None, lm_solver=None, render_full_grid=False, workers=None, address=None):
     """Fit scene parameters so that renders from ``sensors`` match ``targets``.
 
-    scene:    ``mi.Scene`` or a scene dict.
+    scene:    ``mi.Scene``, a scene dict or a scene XML path.
     targets:  one image per sensor (arrays [h, w, C] or EXR/PNG paths).
-    sensors:  list of ``mi.Sensor`` (default: the scene's sensors).
+    sensors:  list of ``mi.Sensor``s, sensor dicts or indices into the scene's sensors
+              (default: the scene's sensors).
     params:   {name or key: initial value or None}; names may be aliases
               (sigma_t, albedo, emission, g, tf.tau, tf.albedo, tf.emission).
               A scalar initial value fills the parameter's current shape.
@@ -183,12 +186,18 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
               dvr_multiple_mc); default False renders each level at its own resolution.
     cg_steps: CG iterations per Levenberg-Marquardt step (default: the number of
               unknowns, where CG on the normal equations terminates exactly).
+    workers:  split the views across this many Ray actors (``optical_models.fitting.parallel``);
+              the scene is then a dict or XML path, the sensors dicts or indices, the model a name.
+    address:  with ``workers``, the Ray cluster to run on (default: a local Ray).
     """
     import mitsuba as mi
     from optical_models.fitting.bridge import SceneRenderer
+    from optical_models.fitting.views import load_views
     t_setup = time.perf_counter()
-    if isinstance(scene, dict):
-        scene = mi.load_dict(scene)
+    if workers is not None:
+        _check_portable(scene, sensors, model)
+    described = (scene, sensors)
+    scene, sensors = load_views(scene, sensors)
     if loss not in LOSSES:
         raise InputError("loss %r: not one of %s" % (loss, ", ".join(LOSSES)))
     if optimiser is not None and optimiser not in OPTIMISERS:
@@ -199,13 +208,13 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
         raise InputError("params: nothing to fit (name at least one parameter)")
     if not (max_steps >= 1):
         raise InputError("max_steps: %r is not a positive step count" % (max_steps,))
-    integrator = _integrator(scene, model)
-    sensors = list(sensors) if sensors is not None else list(scene.sensors())
+    integrator = differentiable_integrator(scene, model)
     arrays, names = load_targets(targets)
     target = _check_targets(arrays, sensors, names)
     if held_out is not None:
+        held_sensor = load_views(scene, [held_out[0]])[1][0]
         (ho_arrays, ho_names) = load_targets([held_out[1]])
-        ho_target = _check_targets(ho_arrays, [held_out[0]], ["held-out " + ho_names[0]])
+        ho_target = _check_targets(ho_arrays, [held_sensor], ["held-out " + ho_names[0]])
     keys = resolve_keys(mi.traverse(scene), list(params))
     renderer = SceneRenderer(scene, keys, sensors, integrator, spp)
     init = _initial_values(renderer, keys, list(params.values()))
@@ -223,40 +232,60 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
         lm_solver = "qr" if n_unknowns <= LM_DENSE_MAX else "cg"
     elif lm_solver not in LM_SOLVERS:
         raise InputError("lm_solver %r: not one of %s" % (lm_solver, ", ".join(LM_SOLVERS)))
-    renderer.fresh_seeds = stochastic and optimiser == "adam"
-    renderer._next_seed = int(seed)
-
-    run = Run(renderer, target, keys, loss, parameterisation, tv_weight, time_budget_s, progress)
-    run.dense = optimiser == "lm" and lm_solver == "qr"
-    levels = _levels(init, coarse_to_fine)
-    run.render_shape = dict(levels[-1]) if render_full_grid else None
-    values = {k: init[k] for k in keys}
-    setup_s = time.perf_counter() - t_setup
-    with catch_sigint(run):
-        for li, shapes in enumerate(levels):
-            values = {k: resample(values[k], shapes[k]) for k in keys}
-            solver = make_solver(optimiser, learning_rate, cg_steps, lm_solver)
-            values = run.level(li, len(levels), values, solver, optimiser, max_steps, stochastic)
-            if run.stop:
-                break
-    # at the final shapes (an interrupted coarse level is resampled up)
-    values = {k: resample(values[k], levels[-1][k]) for k in keys}
-    renderer.fresh_seeds = False
-    images = _render_eval(renderer, values, eval_spp, seed)
+    if workers is None:
+        views = contextlib.nullcontext(renderer)
+    else:
+        from optical_models.fitting.parallel import ViewPool
+        views = ViewPool(described[0], described[1] or list(range(len(sensors))), model, keys, target,
+                         spp, workers, address)
+    with views as renderer:   # the same Run on either: SceneRenderer here, or the pool's actors
+        renderer.fresh_seeds = stochastic and optimiser == "adam"
+        renderer._next_seed = int(seed)
+        run = Run(renderer, target, keys, loss, parameterisation, tv_weight, time_budget_s, progress)
+        run.dense = optimiser == "lm" and lm_solver == "qr"
+        levels = _levels(init, coarse_to_fine)
+        run.render_shape = dict(levels[-1]) if render_full_grid else None
+        values = {k: init[k] for k in keys}
+        setup_s = time.perf_counter() - t_setup
+        with catch_sigint(run):
+            for li, shapes in enumerate(levels):
+                values = {k: resample(values[k], shapes[k]) for k in keys}
+                solver = make_solver(optimiser, learning_rate, cg_steps, lm_solver)
+                values = run.level(li, len(levels), values, solver, optimiser, max_steps, stochastic)
+                if run.stop:
+                    break
+        # at the final shapes (an interrupted coarse level is resampled up)
+        values = {k: resample(values[k], levels[-1][k]) for k in keys}
+        renderer.fresh_seeds = False
+        images = _render_eval(renderer, values, eval_spp, seed)
+        renders = renderer.renders
     result = FitResult(values=values, history=run.history,
                        initial_loss=run.history[0]["loss"] if run.history else float("nan"),
                        final_loss=run.loss_of_result(), optimiser=optimiser, stochastic=stochastic,
                        interrupted=run.interrupted, levels=[{k: list(s[k]) for k in keys} for s in levels],
                        timings={"setup_s": setup_s, "first_step_s": run.first_step_s,
-                                "optimise_s": run.optimise_s, "renders": renderer.renders,
+                                "optimise_s": run.optimise_s, "renders": renders,
                                 "steps": run.steps},
                        images=images, train_psnr=psnr(images, target))
     if held_out is not None:
-        ho = SceneRenderer(scene, keys, [held_out[0]], integrator, spp)
+        ho = SceneRenderer(scene, keys, [held_sensor], integrator, spp)
         image = _render_eval(ho, values, eval_spp, seed)
         result.held_out = {"psnr_db": psnr(image, ho_target), "rmse": rmse(image, ho_target)}
         result.held_out_image = image[0]
     return result
+
+
+def _check_portable(scene, sensors, model):
+    """Refuse, with ``workers``, what cannot be rebuilt in another process (loaded Mitsuba objects)."""
+    if not isinstance(scene, (dict, str, os.PathLike)):
+        raise InputError("workers: the scene must be a dict or an XML path (a loaded mi.Scene "
+                         "cannot be sent to another process)")
+    for i, s in enumerate(sensors or ()):
+        if not isinstance(s, (dict, int, np.integer)) or isinstance(s, bool):
+            raise InputError("workers: sensors[%d] must be a dict or an index into the scene's sensors "
+                             "(a loaded mi.Sensor cannot be sent to another process)" % i)
+    if model is not None and not isinstance(model, str):
+        raise InputError("workers: model must be an integrator name (an integrator object cannot be sent)")
 
 
 def is_monte_carlo(integrator):

@@ -3,8 +3,10 @@
 ``orbit_origin`` frames a bounding sphere at the scene's field of view (``DEFAULT_FOV``); the
 generated scenes of ``optical_models.app.scene`` place their camera with it too. ``load_views``
 builds a scene and its sensors from what can be sent to another process (dicts, an XML path,
-sensor indices) as well as from Mitsuba objects.
+sensor indices) as well as from Mitsuba objects; ``portable`` makes a scene or sensor dict
+picklable (Mitsuba's transforms do not pickle; their matrices do, and come back bit for bit).
 """
+import collections
 import os
 
 import numpy as np
@@ -57,17 +59,41 @@ def orbit_sensor_dicts(vol, views, width, height, spp=16):
     return sensors
 
 
+PortableTransform = collections.namedtuple("PortableTransform", "matrix inverse_transpose")
+
+
+def portable(value):
+    """A scene or sensor description with every ``ScalarTransform4f`` as a ``PortableTransform``."""
+    import mitsuba as mi
+    if isinstance(value, dict):
+        return {k: portable(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [portable(v) for v in value]
+    if isinstance(value, mi.ScalarTransform4f):
+        return PortableTransform(np.array(value.matrix), np.array(value.inverse_transpose))
+    return value
+
+
+def _restored(value):
+    import mitsuba as mi
+    if isinstance(value, dict):
+        return {k: _restored(v) for k, v in value.items()}
+    if isinstance(value, PortableTransform):
+        return mi.ScalarTransform4f(mi.ScalarMatrix4f(value.matrix), mi.ScalarMatrix4f(value.inverse_transpose))
+    return value
+
+
 def load_views(scene, sensors=None):
     """(``mi.Scene``, [``mi.Sensor``]) of a scene and sensors given as objects or descriptions.
 
-    scene:   an ``mi.Scene``, a scene dict or a scene XML path.
+    scene:   an ``mi.Scene``, a scene dict (``portable`` or not) or a scene XML path.
     sensors: None (the scene's sensors) or a list whose entries are ``mi.Sensor``s,
              sensor dicts, or indices into the scene's sensors.
     """
     import mitsuba as mi
     from optical_models.io.scenes import load_scene
     if isinstance(scene, dict):
-        scene = mi.load_dict(scene)
+        scene = mi.load_dict(_restored(scene))
     elif isinstance(scene, (str, os.PathLike)):
         scene = load_scene(scene)
     own = list(scene.sensors())
@@ -76,7 +102,7 @@ def load_views(scene, sensors=None):
     out = []
     for i, s in enumerate(sensors):
         if isinstance(s, dict):
-            s = mi.load_dict(s)
+            s = mi.load_dict(_restored(s))
         elif isinstance(s, (int, np.integer)) and not isinstance(s, bool):
             if not 0 <= s < len(own):
                 raise InputError("sensors[%d]: index %d, but the scene has %d sensors" % (i, s, len(own)))
