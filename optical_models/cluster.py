@@ -13,7 +13,7 @@ Batch renders (``app/batch.py``) and data-parallel fits both use it:
 ``start(address=None, object_store_mb=256)`` starts a private local Ray (``address="local"``:
 never another user's ``ray start`` cluster, and ``$RAY_ADDRESS`` is not read) with a modest
 object store and no dashboard, or joins ``address`` ("HOST:PORT", "ray://HOST:PORT" or "auto").
-A second call does nothing. Ray prints nothing on the user's terminal: worker output stays in
+A second call does nothing (but probes its address). Ray prints nothing on the user's terminal: worker output stays in
 Ray's session logs (``log_to_driver=False``), and the C++ lines ``ray.init`` writes on stderr
 are swallowed. An address where no Ray answers is an ``InputError`` in one line after a 3 s
 connection probe (``ray.init`` itself would retry for minutes).
@@ -82,10 +82,10 @@ def _probe(address):
 def start(address=None, object_store_mb=256):
     """Start a private local Ray, or join the cluster at ``address``; nothing if Ray already runs."""
     import ray
+    if address:
+        _probe(address)   # also when Ray runs already: a bad address is refused all the same
     if ray.is_initialized():
         return
-    if address:
-        _probe(address)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     options = dict(log_to_driver=False, logging_level=logging.ERROR, include_dashboard=False)
     if not address:

@@ -5,8 +5,6 @@ render of the same scene, sensor and seed to 1e-5, whichever worker made it.
 """
 import os
 import pathlib
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -134,17 +132,15 @@ def test_tasks_are_retried_except_on_bad_input(tmp_path, ray_running):
     assert (tmp_path / "input").read_text() == "x"   # bad input is not run again
 
 
-def test_an_address_where_no_ray_answers_is_one_line_and_exit_2(tmp_path):
+def test_an_address_where_no_ray_answers_is_one_line_and_exit_2(tmp_path, capfd):
     import socket
     with socket.socket() as s:   # a local port nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.run([sys.executable, "-m", "optical_models.app.cli", "render", str(scene(tmp_path, "s.xml")),
-                           "--address", "127.0.0.1:%d" % port, "-o", "%s/out/" % tmp_path],
-                          capture_output=True, text=True, cwd=ROOT, timeout=300)
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert proc.returncode == 2 and len(lines) == 1, (proc.returncode, proc.stderr)
-    assert "--address 127.0.0.1:%d: no Ray cluster answers there" % port in lines[0]
+    code, out, err = cli(capfd, "render", scene(tmp_path, "s.xml"), "--address", "127.0.0.1:%d" % port,
+                         "-o", "%s/out/" % tmp_path)
+    assert code == 2 and len(err) == 1, (code, err)
+    assert "--address 127.0.0.1:%d: no Ray cluster answers there" % port in err[0]
     assert not (tmp_path / "out").exists()
 
 
@@ -163,3 +159,18 @@ def test_a_batch_render_into_an_image_name_is_refused_before_any_work(tmp_path, 
     code, out, err = cli(capfd, "render", scene(tmp_path, "s.xml"), "--views", 2, "-o", tmp_path / "out.exr")
     assert code == 2 and len(err) == 1 and "out.exr: a batch render" in err[0] and "give -o DIR/" in err[0], err
     assert sorted(os.listdir(tmp_path)) == ["s.xml"]
+
+
+def test_an_orbit_of_a_scene_xml_frames_its_bounding_box_at_its_film_size(tmp_path, capfd, ray_running):
+    from types import SimpleNamespace
+    from optical_models.app import render
+    from optical_models.fitting.views import orbit_sensors, orbit_views
+    xml = scene(tmp_path, "s.xml")
+    code, out, err = cli(capfd, "render", xml, "--views", 2, "-q", "-o", "%s/orbit/" % tmp_path)
+    assert code == 0 and err == [], err
+    assert sorted(os.listdir(tmp_path / "orbit")) == ["view_000.exr", "view_001.exr"]
+    serial = render.load_scene(xml)
+    box = SimpleNamespace(bbox=(list(serial.bbox().min), list(serial.bbox().max)))
+    for i, sensor in enumerate(orbit_sensors(box, orbit_views(2), 16, 16, 2)):
+        expected, _ = render.render(serial, seed=0, progress=False, sensor=sensor)
+        np.testing.assert_allclose(read(tmp_path / "orbit" / ("view_%03d.exr" % i)), expected, rtol=1e-5, atol=1e-6)
