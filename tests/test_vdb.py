@@ -124,7 +124,7 @@ def test_tinyvdb_written_sparse_grid_box_and_background(tmp_path, compression):
 
 def _descriptor_end(blob):
     """Offset just past the grid count (the first descriptor starts there)."""
-    c = vdb._Cursor("x", blob)
+    c = vdb.Cursor("x", blob)
     c.unpack("qIIIB")
     c.take(36)
     c.metadata()
@@ -136,7 +136,7 @@ def two_grids(a, b, type_b=None):
     """One file holding the grids of the one-grid files ``a`` then ``b`` (positions relocated)."""
     start = _descriptor_end(a)
     head = a[:start - 4] + struct.pack("<I", 2)
-    c = vdb._Cursor("b", b)
+    c = vdb.Cursor("b", b)
     c.pos = start
     name, kind = c.string(), c.string()
     c.string()
@@ -168,8 +168,8 @@ def test_grid_selection(tmp_path):
 
 def with_map(blob, kind, doubles):
     """The one-grid file ``blob`` with its transform replaced (the descriptor's positions moved)."""
-    c = vdb._Cursor("x", blob)
-    grid, _, c.pos = vdb._choose(c, vdb._descriptors(c), None)
+    c = vdb.Cursor("x", blob)
+    grid, _, _, c.pos = vdb.choose_grid("x", vdb._descriptors(c), None, (vdb.TREE,))
     c.unpack("I")
     c.metadata()
     at = c.pos
@@ -177,7 +177,7 @@ def with_map(blob, kind, doubles):
     new = struct.pack("<I", len(kind)) + kind.encode() + struct.pack("<%dd" % len(doubles), *doubles)
     delta = len(new) - (c.pos - at)
     out = bytearray(blob[:at] + new + blob[c.pos:])
-    d = vdb._Cursor("x", blob)
+    d = vdb.Cursor("x", blob)
     d.pos = _descriptor_end(blob)
     for _ in range(3):
         d.string()

@@ -43,7 +43,7 @@ _MAPS = {"TranslationMap": 3, "ScaleMap": 15, "UniformScaleMap": 15, "ScaleTrans
          "UniformScaleTranslateMap": 18, "AffineMap": 16}   # doubles after the map's name
 
 
-class _Cursor:
+class Cursor:
     """Little-endian reads from the file's bytes; reading past the end names the truncation."""
 
     def __init__(self, name, blob):
@@ -94,21 +94,19 @@ def _descriptors(c):
     return grids
 
 
-def _choose(c, grids, grid):
-    listed = " ".join("%s (%s)" % (n, k) for n, k, _, _ in grids) or "none"
-    floats = [g for g in grids if g[1] in (TREE, TREE + "_HalfFloat")]
+def choose_grid(name, grids, grid, floats):
+    """The entry of ``grids`` [(name, type, ...)] named ``grid``, else "density", else the only float one."""
+    listed = " ".join("%s (%s)" % (g[0], g[1]) for g in grids) or "none"
     named = [g for g in grids if g[0] == (grid or "density")]
     if grid is None and not named:
-        named = floats if len(floats) == 1 else []
+        named = [g for g in grids if g[1] in floats]
+        named = named if len(named) == 1 else []
     if len(named) != 1:
-        raise error(c.name, "grid", grid or "density", "%s; the grids are: %s" % (
+        raise error(name, "grid", grid or "density", "%s; the grids are: %s" % (
             "names %d grids" % len(named) if named else "is not found (pick one with --grid)", listed))
-    name, kind, parent, pos = named[0]
-    if named[0] not in floats:
-        raise error(c.name, "grid %s" % name, kind, "is not a float grid (%s)" % TREE)
-    if parent:
-        raise error(c.name, "grid %s" % name, parent, "is an instance of another grid (not read)")
-    return name, kind.endswith("_HalfFloat"), pos
+    if named[0][1] not in floats:
+        raise error(name, "grid %s" % named[0][0], named[0][1], "is not a float grid (%s)" % floats[0])
+    return named[0]
 
 
 def _transform(c, grid):
@@ -129,15 +127,15 @@ def _transform(c, grid):
     return scale, translation
 
 
-def _inflate(c, packed, size, blosc_packed):
-    """Decompress one zip or blosc block of ``size`` bytes (no more is ever inflated)."""
+def inflate(c, packed, size, blosc_packed):
+    """Decompress one zip or blosc block of at most ``size`` bytes (no more is ever inflated)."""
     if blosc_packed:
         try:
             import blosc
         except ImportError:
             raise error(c.name, "compression", "blosc", "needs the blosc package (pip install blosc)") from None
-        if len(packed) < 16 or struct.unpack_from("<I", packed, 4)[0] != size:
-            raise error(c.name, "data", "a blosc block", "at byte %d does not hold %d bytes" % (c.pos, size))
+        if len(packed) < 16 or struct.unpack_from("<I", packed, 4)[0] > size:
+            raise error(c.name, "data", "a blosc block", "at byte %d holds more than %d bytes" % (c.pos, size))
         try:
             return blosc.decompress(packed)
         except Exception as e:           # blosc raises bare errors for corrupt data
@@ -156,7 +154,7 @@ def _stored(c, n, compression, half):
         return np.zeros(0, np.float32)
     if compression & (ZIP | BLOSC):
         packed = c.unpack("q")[0]
-        blob = c.take(-packed) if packed <= 0 else _inflate(c, c.take(packed), size, compression & BLOSC)
+        blob = c.take(-packed) if packed <= 0 else inflate(c, c.take(packed), size, compression & BLOSC)
     else:
         blob = c.take(size)
     if len(blob) != size:
@@ -221,7 +219,7 @@ def _topology(c, compression, half):
     return background, np.array([o for o, _ in leaves], np.int64).reshape(-1, 3), [m for _, m in leaves], tiles
 
 
-def _box(name, grid, origins, masks, tiles, max_voxels):
+def box(name, grid, origins, masks, tiles, max_voxels):
     """(lo, hi) index bounds of the active voxels and active tiles, within the voxel budget."""
     cube = masks.reshape(-1, 8, 8, 8)
     rows = np.stack([cube.any(axis=(2, 3)), cube.any(axis=(1, 3)), cube.any(axis=(1, 2))], axis=1)   # [n, xyz, 8]
@@ -235,10 +233,31 @@ def _box(name, grid, origins, masks, tiles, max_voxels):
     return lo, hi
 
 
+def fill(lo, hi, background, tiles, leaves):
+    """The dense [z, y, x] box lo..hi: the background, then tiles (origin, size, value, active), then
+    leaves (origin - lo, 512 values with x slowest)."""
+    data = np.full(tuple((hi - lo)[::-1]), background, np.float32)
+    for origin, n, value, _ in tiles:
+        a, b = np.maximum(origin - lo, 0), np.minimum(origin + n - lo, hi - lo)
+        if np.all(b > a):
+            data[a[2]:b[2], a[1]:b[1], a[0]:b[0]] = value
+    for origin, values in leaves:
+        block = values.reshape(8, 8, 8).transpose(2, 1, 0)
+        a, b = np.maximum(origin, 0), np.minimum(origin + 8, hi - lo)
+        if np.all(b > a):
+            data[a[2]:b[2], a[1]:b[1], a[0]:b[0]] = block[a[2] - origin[2]:b[2] - origin[2],
+                                                          a[1] - origin[1]:b[1] - origin[1],
+                                                          a[0] - origin[0]:b[0] - origin[0]]
+    return data
+
+
 def read_vdb(name, path, grid, max_voxels):
     """(data [z, y, x], spacing, origin, stored dtype) of one float grid's active box."""
-    c = _Cursor(name, read_bytes(name, path, max_voxels))
-    grid, half, c.pos = _choose(c, _descriptors(c), grid)
+    c = Cursor(name, read_bytes(name, path, max_voxels))
+    grid, kind, parent, c.pos = choose_grid(name, _descriptors(c), grid, (TREE, TREE + "_HalfFloat"))
+    if parent:
+        raise error(name, "grid %s" % grid, parent, "is an instance of another grid (not read)")
+    half = kind.endswith("_HalfFloat")
     compression = c.unpack("I")[0]
     c.metadata()
     scale, translation = _transform(c, grid)
@@ -246,21 +265,14 @@ def read_vdb(name, path, grid, max_voxels):
     check_count(name, "grid %s leaves x 512 values" % grid, (len(origins), 512), max_voxels)
     masks = np.unpackbits(np.frombuffer(b"".join(topology_masks), np.uint8), bitorder="little")
     masks = masks.reshape(-1, 512).astype(bool)
-    lo, hi = _box(name, grid, origins, masks, tiles, max_voxels)
-    data = np.full(tuple((hi - lo)[::-1]), background, np.float32)
-    for origin, n, value, _ in tiles:
-        a, b = np.maximum(origin - lo, 0), np.minimum(origin + n - lo, hi - lo)
-        if np.all(b > a):
-            data[a[2]:b[2], a[1]:b[1], a[0]:b[0]] = value
-    for origin, mask, bits in zip(origins - lo, topology_masks, masks):
-        if c.take(64) != mask:
-            raise error(name, "grid %s" % grid, "a leaf mask", "at byte %d differs from the topology's" % c.pos)
-        block = _values(c, bits, compression, half, background).reshape(8, 8, 8).transpose(2, 1, 0)
-        a, b = np.maximum(origin, 0), np.minimum(origin + 8, hi - lo)
-        if np.all(b > a):
-            data[a[2]:b[2], a[1]:b[1], a[0]:b[0]] = block[a[2] - origin[2]:b[2] - origin[2],
-                                                          a[1] - origin[1]:b[1] - origin[1],
-                                                          a[0] - origin[0]:b[0] - origin[0]]
+    lo, hi = box(name, grid, origins, masks, tiles, max_voxels)
+
+    def leaves():
+        for origin, mask, bits in zip(origins - lo, topology_masks, masks):
+            if c.take(64) != mask:
+                raise error(name, "grid %s" % grid, "a leaf mask", "at byte %d differs from the topology's" % c.pos)
+            yield origin, _values(c, bits, compression, half, background)
+    data = fill(lo, hi, background, tiles, leaves())
     origin = translation + scale * (lo - 0.5)
     return data, tuple(scale), tuple(origin), "float16" if half else "float32"
 
