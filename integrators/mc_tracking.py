@@ -5,10 +5,15 @@ Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majora
 * ``free_flight``: delta tracking to the next real scattering (exact sampling in a
   homogeneous grey medium), with history-aware spectral tracking for RGB extinction
   (one grey majorant mu >= max_channel tau):
-  at every tentative collision the emission C·tau/mu is scored, then scattering
-  or a null collision is chosen with P_s = mean(beta·sigma_s)/mean(beta·(sigma_s+sigma_n)),
-  P_n = 1 - P_s (absorption is a weight, not an event), so the mean of the RGB
-  throughput beta never grows and no channel can blow up (Mitsuba issue #1846).
+  at every tentative collision the emission C·tau/mu is scored, then a real or a
+  null collision is chosen with P_r = mean(beta·tau)/mean(beta·mu), P_n = 1 - P_r
+  (volpath's scheme; a real collision scatters with the weight sigma_s/(mu·P_r), the
+  albedo for grey tau), so the mean of the RGB throughput beta never grows and no
+  channel can blow up (Mitsuba issue #1846). Where the albedo is 0 (all channels) a
+  path cannot scatter: there P_r = 0 and the null weight sigma_n/mu is ratio tracking,
+  a smooth estimator of the transmittance. Weighting absorption everywhere (P_r from
+  sigma_s alone) was measured 1.3-1.5x noisier per sample on Mitsuba's heterogeneous
+  scenes at equal cost (``benchmarks/mitsuba_scenes.py``).
 * ``transmittance``: residual ratio tracking of a shadow ray across null-BSDF
   surfaces (their ``eval_null_transmission``) and media changes (closed form
   exp(-tau·l) in homogeneous media); an opaque surface ends it with T = 0.
@@ -125,12 +130,14 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode):
                 contrib = beta * sigma_t * emission / maj
                 L[col] = L + dr.detach(contrib if is_primal else -contrib)
 
-                # scatter or null (absorption is weighted, not sampled)
+                # real (scattering with weight sigma_s/(mu·p_s)) or null; where the albedo is 0,
+                # every collision is null with weight sigma_n/mu (ratio tracking)
                 sigma_s = albedo * sigma_t
                 sigma_n = maj - sigma_t
+                sigma_r = dr.select(dr.any(albedo > 0), sigma_t, 0.0)
                 b = dr.detach(beta)
-                den = dr.detach(dr.mean(b * (sigma_s + sigma_n)))
-                p_s = dr.detach(dr.mean(b * sigma_s)) / dr.select(den > 0, den, 1.0)
+                den = dr.detach(dr.mean(b * (sigma_r + sigma_n)))
+                p_s = dr.detach(dr.mean(b * sigma_r)) / dr.select(den > 0, den, 1.0)
                 u = sampler.next_1d(col)
                 ev_s = col & (den > 0) & (u < p_s)
                 ev_n = col & (den > 0) & ~ev_s & (p_s < 1)

@@ -42,8 +42,10 @@ def ct(data_dir):
 
 @pytest.mark.parametrize("max_depth", [1, 2, 8, -1])
 def test_smoke_vs_volpath(smoke, max_depth):
+    # volpath at 128 spp per batch: at 32 its rare bright paths (max_depth -1) were missing from a
+    # whole tile, and the batch variance could not show it (seed 200: z = -6.5 against ours at 1024 spp)
     ours = mc_batches(smoke, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": max_depth}), 32, 4, 100)
-    ref = mc_batches(smoke, mi.load_dict({"type": "volpath", "max_depth": max_depth}), 32, 4, 200)
+    ref = mc_batches(smoke, mi.load_dict({"type": "volpath", "max_depth": max_depth}), 128, 4, 200)
     z = z_tests(ours, ref)
     assert np.all(np.isfinite(ours))
     assert np.abs(z).max() < Z_CRIT, z
