@@ -1,9 +1,10 @@
-"""OpenVDB input and output (optical_models/io/vdb.py).
+"""OpenVDB input and output, NanoVDB input (optical_models/io/vdb.py, nvdb.py).
 
 Oracles, independent of the reader under test: tinyvdb (PyPI) reads the files `write_vdb` makes (its
 dense copy and transform; these files stay under its 64-leaves-per-node limit) and writes files of its
 own (`replace_grid_from_sparse`, every compression) that the reader must decode; a file written by
-OpenVDB 10 itself (tests/data/openvdb, tiles, half floats, blosc) whose contents are known in closed form;
+OpenVDB 10 itself (tests/data/openvdb, tiles, half floats, blosc) whose contents are known in closed form,
+and its NanoVDB conversions by nanovdb_convert 32.4 (zip, blosc; one segment per grid);
 the data README's dense copy of ``shared/data/smoke.vdb``, made by another program, must match exactly.
 Multi-grid files, other maps and broken files are made from written ones by editing their bytes.
 All checks are deterministic.
@@ -90,6 +91,25 @@ def test_openvdb_written_file_with_tiles_and_half_floats():
         np.testing.assert_allclose(vol.origin, 0.2 * (lo - 0.5))
     np.testing.assert_array_equal(om.load_volume(path, grid="temperature").data, [[[9.0]]])
     refused(path, "grid vel", "not a float grid", grid="vel")
+
+
+@pytest.mark.parametrize("name", ["openvdb_tiles.nvdb", "openvdb_tiles_blosc.nvdb"])
+def test_nanovdb_conversion_reads_as_the_openvdb_file(name):
+    folder = pathlib.Path(__file__).parent / "data" / "openvdb"
+    vol, ref = om.load_volume(folder / name), om.load_volume(folder / "openvdb_tiles.vdb")
+    np.testing.assert_array_equal(vol.data, ref.data)                  # the closed form checked above
+    assert vol.spacing == ref.spacing and vol.origin == ref.origin and vol.sizes == (61, 48, 50)
+    if name == "openvdb_tiles.nvdb":                                   # four grids, one file segment each
+        np.testing.assert_array_equal(om.load_volume(folder / name, grid="temperature").data, [[[9.0]]])
+        refused(folder / name, "grid vel", "type 6", "not a float grid (Float)", grid="vel")
+
+
+def test_bad_nanovdb_files_are_refused_in_one_line(tmp_path):
+    good = (pathlib.Path(__file__).parent / "data" / "openvdb" / "openvdb_tiles.nvdb").read_bytes()
+    for cut in np.linspace(1, len(good) - 1, 23).astype(int):
+        refused(put(tmp_path, "cut.nvdb", good[:cut]))
+    refused(put(tmp_path, "magic.nvdb", b"NanoVDBX" + good[8:]), "field 'magic'")
+    refused(put(tmp_path, "small.nvdb", good), "over the budget of 100", "--max-voxels", max_voxels=100)
 
 
 def test_save_volume_writes_vdb_atomically(tmp_path):

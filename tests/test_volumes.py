@@ -4,8 +4,7 @@ Oracles: the data README's table (sizes, type, spacing, range), pynrrd's own rea
 via numpy, and Mitsuba (mi.VolumeGrid.write for the .vol byte layout, gridvolume for reading).
 Formats no shipped file has (gzip-encoded raw, attached float32 NRRD) are written here in
 tmp_path. All checks are deterministic; float tolerances are float32 rounding of the .vol bbox
-(rtol 1e-6). OpenVDB files are tested in test_vdb.py; NanoVDB is not read and must be refused with a
-hint.
+(rtol 1e-6). OpenVDB and NanoVDB files are tested in test_vdb.py.
 """
 import errno
 import gzip
@@ -131,11 +130,6 @@ def test_smoke_raw_with_given_layout(loaded):
     lo, hi = vol.value_range
     assert lo == 0 and abs(hi - 5.39) < 0.01          # README: range 0-5.39
     np.testing.assert_array_equal(vol.data, loaded(SMOKE).data)   # same as inferred from the name
-
-
-def test_nanovdb_is_refused_with_a_hint(tmp_path):
-    path = write(tmp_path, "smoke.nvdb", b"NanoVDB0" + bytes(64))   # NanoVDB's magic number
-    expect_error(lambda: om.load_volume(path), "smoke.nvdb", "extension", "convert it to .vdb")
 
 
 def test_vol_round_trip_real_volume(loaded, tmp_path):

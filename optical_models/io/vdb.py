@@ -14,8 +14,7 @@ library; Debian's python3-openvdb serves the system Python only): on ``shared/da
 ``to_sparse`` and ``materialize_dense`` keep 21005 of the 1049275 active voxels (at most 64 leaves per
 internal node), and its half-float decoding halves 52998 subnormal values; it also cannot write a grid
 from scratch. The format is parsed here instead (OpenVDB's io/Compression.h layout); tinyvdb remains an
-independent reader of the files `write_vdb` makes, in the tests. NanoVDB (.nvdb) is not read: tinyvdb's
-NanoVDB reader sees only the first grid of a file and crashed (SIGSEGV) on 11 of 12 truncated files.
+independent reader of the files `write_vdb` makes, in the tests. NanoVDB files: `nvdb`.
 
 Refused in one line (`InputError`, file, field, value): a wrong magic number, a truncated file, other
 versions, trees or grid types, rotated maps, instanced grids, and a box or leaf count over the

@@ -1,4 +1,4 @@
-"""Read and write volumes: Mitsuba .vol, NRRD (.nrrd / detached .nhdr), raw, numpy, OpenVDB (.vdb).
+"""Read and write volumes: Mitsuba .vol, NRRD (.nrrd / detached .nhdr), raw, numpy, OpenVDB, NanoVDB.
 
 A `Volume` is a grid of voxels *as cells*: N voxels of spacing s span N*s, and
 voxel (i, j, k) covers origin + [i, i+1] x [j, j+1] x [k, k+1] * spacing. That is
@@ -22,9 +22,9 @@ Conventions of every reader:
 - Mitsuba's gridvolume ignores the bbox stored in a .vol file; `to_mitsuba`
   passes the placement as ``to_world`` instead.
 
-- A ``.vdb`` file gives one float grid (``grid=``, default "density" or its only
-  float grid), its active bounding box made dense (`vdb`). NanoVDB (.nvdb) is not
-  read: convert it to .vdb (OpenVDB's ``nanovdb_convert``).
+- A ``.vdb`` (``.nvdb``) file gives one float grid (``grid=``, default "density"
+  or its only float grid), its active bounding box made dense (`vdb`, `nvdb`);
+  ``.vdb`` is also written.
 
 Bad input raises `optical_models.errors.InputError` naming file, field and value.
 
@@ -38,6 +38,7 @@ import numpy as np
 
 from optical_models.errors import InputError
 from optical_models.io.files import atomic_write
+from optical_models.io.nvdb import read_nvdb
 from optical_models.io.vdb import read_vdb, write_vdb
 from optical_models.io.volume_formats import (EXTENSIONS, MAX_VOXELS, check_spacing, error, read_npy, read_nrrd,
                                              read_raw, read_vol, write_vol)
@@ -137,12 +138,12 @@ def _volume(parts, path):
 
 
 def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", max_voxels=None, grid=None):
-    """Read a volume from .vol, .nrrd, .nhdr, .raw, .raw.gz, .npy or .vdb (by extension).
+    """Read a volume from .vol, .nrrd, .nhdr, .raw, .raw.gz, .npy, .vdb or .nvdb (by extension).
 
     ``sizes`` (X, Y, Z), ``dtype`` and ``endian`` describe headerless .raw data
     only; ``spacing`` (a number or (sx, sy, sz)) overrides the file's spacing.
     ``max_voxels`` (default ``MAX_VOXELS``) is the budget of values the file may hold.
-    ``grid`` names the grid of an OpenVDB file.
+    ``grid`` names the grid of an OpenVDB or NanoVDB file.
     """
     try:
         path = os.fsdecode(os.fspath(path))
@@ -152,12 +153,10 @@ def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", 
     max_voxels = MAX_VOXELS if max_voxels is None else max_voxels
     if isinstance(max_voxels, bool) or not isinstance(max_voxels, (int, np.integer)) or max_voxels < 1:
         raise error(name, "max_voxels", max_voxels, "is not a positive integer")
-    if ext == ".nvdb":
-        raise error(name, "extension", repr(ext), "(NanoVDB) is not read: convert it to .vdb (nanovdb_convert)")
-    if ext not in EXTENSIONS + (".vdb",):
-        raise error(name, "extension", repr(ext), "is not one of " + " ".join(EXTENSIONS + (".vdb",)))
-    if grid is not None and ext != ".vdb":
-        raise error(name, "grid", grid, "is only used for .vdb files")
+    if ext not in EXTENSIONS + (".vdb", ".nvdb"):
+        raise error(name, "extension", repr(ext), "is not one of " + " ".join(EXTENSIONS + (".vdb", ".nvdb")))
+    if grid is not None and ext not in (".vdb", ".nvdb"):
+        raise error(name, "grid", grid, "is only used for .vdb and .nvdb files")
     if ext not in (".raw", ".raw.gz"):
         for field, value in (("sizes", sizes), ("dtype", dtype)):
             if value is not None:
@@ -166,15 +165,15 @@ def load_volume(path, *, sizes=None, dtype=None, spacing=None, endian="little", 
         return _volume(read_nrrd(name, path, spacing, max_voxels), path)
     if ext == ".vol":
         vol = _volume(read_vol(name, path, max_voxels), path)
-    elif ext == ".vdb":
-        vol = _volume(read_vdb(name, path, grid, max_voxels), path)
+    elif ext in (".vdb", ".nvdb"):
+        vol = _volume((read_vdb if ext == ".vdb" else read_nvdb)(name, path, grid, max_voxels), path)
     elif ext == ".npy":
         vol = _volume(read_npy(name, path, max_voxels), path)
     else:
         vol = _volume(read_raw(name, path, sizes, dtype, endian, ext == ".raw.gz", max_voxels), path)
     if spacing is None:
         return vol
-    origin = vol.origin if ext in (".vol", ".vdb") else None
+    origin = vol.origin if ext in (".vol", ".vdb", ".nvdb") else None
     return dataclasses.replace(vol, spacing=check_spacing(name, spacing), origin=origin)
 
 
