@@ -226,8 +226,8 @@ def build_parser():
     r.add_argument("scene", nargs="*", help="Mitsuba scene XML (several: a batch render)")
     r.add_argument("-o", "--output", required=True,
                    help="output image (.exr linear or .png sRGB), or a folder DIR/ for a batch render")
-    r.add_argument("--volume", help="volume file (.vol .nrrd .nhdr .raw .npy .vdb)")
-    r.add_argument("--grid", metavar="NAME", help="grid of a .vdb volume (default: density or the only float grid)")
+    r.add_argument("--volume", help="volume file (.vol .nrrd .nhdr .raw .npy .vdb .nvdb)")
+    r.add_argument("--grid", metavar="NAME", help="grid of a .vdb/.nvdb volume (default: density or the only float grid)")
     r.add_argument("--transfer-function", help="transfer function JSON (with --volume)")
     r.add_argument("--model", help="model (integrator) name, see `optical-models models`")
     r.add_argument("--integrator", help="integrator plugin name (overrides the scene's)")

@@ -19,7 +19,7 @@ def add_fit_parser(subparsers):
     f = subparsers.add_parser("fit", help="fit extinction, albedo, emission or a transfer function to images")
     f.add_argument("scene", nargs="?", help="Mitsuba scene XML (its sensors view the targets)")
     f.add_argument("--volume", help="volume file: fit inside a generated scene, seen by an orbit of views")
-    f.add_argument("--grid", metavar="NAME", help="grid of a .vdb --volume (default: density or the only float grid)")
+    f.add_argument("--grid", metavar="NAME", help="grid of a .vdb/.nvdb --volume (default: density or the only float grid)")
     f.add_argument("--transfer-function", help="TF JSON (with --volume: the volume is a field classified by it)")
     f.add_argument("--model", default=None, help="integrator that renders the targets (default: the scene's, "
                                                   "or dvr_emission_absorption with --volume)")
