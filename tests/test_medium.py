@@ -241,7 +241,8 @@ def test_bad_input_errors(tmp_path):
         make(albedo=mi.ScalarColor3d(0.5, 1.25, 0.5))
     with pytest.raises(InputError, match=r"'sigma_t' = \[-1.0, -1.0, -1.0\], channel 0, is -1.0"):
         make(sigma_t=-1.0)
-    with pytest.raises(InputError, match="all grids must share one resolution and world box"):
+    with pytest.raises(InputError, match="all grids must share one resolution and world box; parameter 'sigma_t' is "
+                       r"\(5, 4, 3\) .* but parameter 'albedo' is \(6, 4, 3\)"):
         make(sigma_t=grid(d), albedo=grid(np.ones((3, 4, 6, 1)) * 0.5))
     with pytest.raises(InputError, match="all grids must share one resolution and world box"):
         make(sigma_t=grid(d), albedo=grid(d * 0.5, ODD))
@@ -257,7 +258,7 @@ def test_bad_input_errors(tmp_path):
         make(sigma_t={"type": "constvolume", "value": 1.0})
     with pytest.raises(InputError, match="nothere.json: cannot read transfer function"):
         make(field=grid(d), transfer_function=str(tmp_path / "nothere.json"))
-    with pytest.raises(InputError, match="<json text>: field 'points': missing key"):
+    with pytest.raises(InputError, match=r"transfer_function \(JSON text\): field 'points': missing key"):
         make(field=grid(d), transfer_function='{"field_range": [0, 1]}')
     nan_field = d.copy()
     nan_field[0, 1, 2, 0] = np.nan

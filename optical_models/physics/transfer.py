@@ -359,7 +359,7 @@ class TransferFunction:
             return spec
         spec = str(spec)
         if spec.lstrip().startswith("{"):
-            return cls.loads(spec)
+            return cls.loads(spec, "transfer_function (JSON text)")
         if os.path.exists(spec) or spec.endswith(".json"):
             return cls.from_json(spec)
         return cls.preset(spec)

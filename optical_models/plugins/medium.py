@@ -199,11 +199,13 @@ class DVRMedium(mi.Medium):
             self._bbox = mi.ScalarBoundingBox3f(mi.ScalarPoint3f(-dr.inf), mi.ScalarPoint3f(dr.inf))
             self._res = (1, 1, 1)
             return
+        (first, _), *others = self._volumes()
         self._bbox, self._res = vols[0].bbox(), tuple(int(r) for r in vols[0].resolution())
-        for vol in vols[1:]:
+        for key, vol in others:
             if tuple(int(r) for r in vol.resolution()) != self._res or vol.bbox() != self._bbox:
-                raise InputError("%s: all grids must share one resolution and world box; got %s in %s and %s in %s"
-                                 % (self._where, self._res, _box(self._bbox), tuple(vol.resolution()),
+                raise InputError("%s: all grids must share one resolution and world box; parameter '%s' is %s in %s "
+                                 "but parameter '%s' is %s in %s"
+                                 % (self._where, first, self._res, _box(self._bbox), key, tuple(vol.resolution()),
                                     _box(vol.bbox())))
 
     def _validate_grids(self):
