@@ -1,9 +1,11 @@
 """Render scenes with progress (loading scenes and integrators by name: ``optical_models.io.scenes``).
 
-Rendering with many samples is split into passes with a progress bar; passes use
-distinct seeds and are averaged, which equals one render with the total sample count
-in expectation. The second pass's time (the first pays the kernel compile and any
-grid solve) gives an estimate: above ``max_hours`` (default ``MAX_RENDER_HOURS``,
+Rendering is split into passes with a progress bar; passes use distinct seeds and
+are averaged, which equals one render with the total sample count in expectation.
+The first pass has 1 spp (it pays the kernel compile and any grid solve), every
+later one at most ``pass_budget_s`` (2 s) of samples, so that SIGINT, which Python
+can only raise between passes, is answered within about one pass. The second
+pass's time gives an estimate: above ``max_hours`` (default ``MAX_RENDER_HOURS``,
 raised with ``--max-render-hours``) the render is refused, above ten minutes the
 estimate is printed (also with ``-q``).
 
@@ -101,14 +103,17 @@ def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, wh
     if total < 1:
         raise InputError("%s: sampler: sample_count %d is not a positive sample count (set it >= 1, or pass --spp)"
                          % (where, total))
+
+    def samples(k, done):   # k samples per pixel with their own seed, weighted by k
+        return np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=seed + done),
+                        np.float64) * k
+
     t0 = time.perf_counter()
-    first = min(total, 4)
-    acc = np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=first, seed=seed), np.float64) * first
-    done = first
-    if done < total:   # the first pass paid the kernel compile (and a grid solve): time a warm one
-        k = min(first, total - done)
+    acc, done = samples(1, 0), 1   # 1 spp: the kernel compile (and a grid solve) in the shortest pass
+    if done < total:   # a warm pass within the budget (the first's time is an upper bound) gives the estimate
+        k = int(max(1, min(total - done, 4, pass_budget_s / max(time.perf_counter() - t0, 1e-9))))
         t1 = time.perf_counter()
-        acc += np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=seed + done), np.float64) * k
+        acc += samples(k, done)
         done, per_spp = done + k, (time.perf_counter() - t1) / k
     if done < total:
         estimate = per_spp * total
@@ -126,8 +131,7 @@ def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, wh
             bar = tqdm(total=total, initial=done, unit="spp", desc="render", leave=False)
         while done < total:
             k = min(chunk, total - done)
-            img = mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=seed + done)
-            acc += np.array(img, np.float64) * k
+            acc += samples(k, done)
             done += k
             if bar:
                 bar.update(k)
