@@ -138,27 +138,61 @@ def _targets(scene, sensors):
     return list(V.render_views(scene, sensors))
 
 
-def test_small_fit_reduces_the_loss_tenfold():
+def _relative_error(x, truth):
+    x, truth = np.ravel(x), np.ravel(truth)
+    return float(np.linalg.norm(x - truth) / np.linalg.norm(truth))
+
+
+def test_small_fit_moves_the_extinction_grid_towards_the_truth():
+    """L-BFGS on the 8³ extinction grid from 2 views (16², noise-free targets of the true grid).
+    Two views of 512 voxels leave a null space, so the grid is not recovered exactly: the relative
+    error ||x - truth|| / ||truth|| measured 0.828 at the start (constant 0.05), 0.479 after these 15
+    steps and 0.397 after 40 (commit 242d643); 0.5 is what 15 steps honestly reach."""
     scene, vol = grid_scene()
     sensors = two_views(vol)
     targets = _targets(scene, sensors)
+    key = F.resolve_keys(mi.traverse(scene), ["sigma_t"])[0]
+    truth = np.array(mi.traverse(scene)[key])
     held = V.orbit_sensors(vol, V.held_out_view(2), SIZE, SIZE, 1)[0]
     held_target = V.render_views(scene, [held])[0]
     r = F.fit(scene, targets, sensors, params={"sigma_t": 0.05}, max_steps=15, optimiser="lbfgs",
               held_out=(held, held_target), progress=False)
     assert r.final_loss < r.initial_loss / 10
     assert r.optimiser == "lbfgs" and not r.stochastic
-    assert r.values[F.resolve_keys(mi.traverse(scene), ["sigma_t"])[0]].shape == (8, 8, 8, 1)
+    assert r.values[key].shape == (8, 8, 8, 1)
+    assert _relative_error(np.full_like(truth, 0.05), truth) > 0.8
+    assert _relative_error(r.values[key], truth) < 0.5
     assert np.isfinite(r.held_out["psnr_db"]) and r.history
 
 
-def test_levenberg_marquardt_is_the_default_for_a_tf():
+def test_levenberg_marquardt_recovers_the_tf():
+    """The 4 x RGB extinction control values of the transfer function from 0.05 everywhere: the
+    truth (0.02, 0.05, 0.1, 0.2) is identifiable from 2 views, and LM converges quadratically.
+    Largest relative error measured (commit 242d643): 17% after 5 steps, 9.2% after 6, 5.5% after
+    7, 9.8e-5 after 10, 1e-6 (float32 renders) after 20; 1e-3 leaves 10x to the 10-step value."""
     scene, vol = tf_scene()
     sensors = two_views(vol)
     targets = _targets(scene, sensors)
-    r = F.fit(scene, targets, sensors, params={"tf.tau": 0.05}, max_steps=5, progress=False)
+    r = F.fit(scene, targets, sensors, params={"tf.tau": 0.05}, max_steps=10, progress=False)
     assert r.optimiser == "lm"                     # 12 unknowns: Levenberg-Marquardt by default
-    assert r.final_loss < r.initial_loss / 10      # measured: / 90 in 5 steps (dense QR solve)
+    assert r.final_loss < r.initial_loss / 10
+    key = F.resolve_keys(mi.traverse(scene), ["tf.tau"])[0]
+    tau = np.ravel(r.values[key]).reshape(4, -1)
+    truth = np.array([0.02, 0.05, 0.1, 0.2])[:, None]
+    assert np.abs(tau / truth - 1).max() < 1e-3, tau
+
+
+def test_levenberg_marquardt_recovers_the_phase_asymmetry():
+    """Henyey-Greenstein g of the single-scattering grid scene from g = 0 (truth 0.3): measured
+    (commit 242d643) 0.2395 after 5 steps and 0.29999998 after 10; 1e-4 is far above that floor
+    (float32 renders) and far below the 5-step error."""
+    scene, vol = grid_scene("dvr_single_scatter", {"type": "hg", "g": 0.3})
+    sensors = two_views(vol)
+    targets = _targets(scene, sensors)
+    r = F.fit(scene, targets, sensors, params={"g": 0.0}, max_steps=10, progress=False)
+    assert r.optimiser == "lm"
+    g = float(np.ravel(r.values[F.resolve_keys(mi.traverse(scene), ["g"])[0]])[0])
+    assert abs(g - 0.3) < 1e-4, g
 
 
 @pytest.mark.parametrize("render_full_grid", [False, True])
