@@ -343,6 +343,18 @@ def test_scene_errors_keep_their_cause(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_deep_xml_and_empty_film_refused_before_mitsuba_parses(tmp_path, capsys):
+    """100000 nested elements crashed Mitsuba's parser (SIGSEGV); a film width of 0 was reported as a
+    field of view out of [0, 180]."""
+    deep = scene_file(tmp_path, "deep.xml", body="<scene version='3.0.0'>" + "<shape type='cube'>" * 100000
+                      + "</shape>" * 100000 + "</scene>")
+    refused(capsys, "render", deep, "-o", tmp_path / "o.exr", fragments=("deep.xml", "nested 101 deep"))
+    zero = scene_file(tmp_path, "zero.xml", body=SCENE_OK.replace('name="width" value="$res"', 'name="width" value="0"')
+                      % ("", HOMOGENEOUS))
+    refused(capsys, "render", zero, "-o", tmp_path / "o.exr", fragments=("zero.xml", "film: field 'width': 0"))
+    assert not (tmp_path / "o.exr").exists()
+
+
 def test_mitsuba_media_with_bad_values(tmp_path, capsys):
     import mitsuba as mi
     out = tmp_path / "o.exr"

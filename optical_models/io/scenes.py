@@ -5,7 +5,8 @@ each; ``available_models()`` says which are registered for the current variant;
 ``load_scene`` reads a scene XML and ``make_integrator`` builds an integrator by name.
 Mitsuba's error texts keep their cause in the one line: the nested line of an
 ``<include>``, the list of unused ``-D`` parameters, the ``.vol`` file a gridvolume
-could not read (Mitsuba says only "Invalid volume file!").
+could not read (Mitsuba says only "Invalid volume file!"); an XML nested too deeply
+(Mitsuba's parser crashed) or a film of width or height 0 is refused before Mitsuba reads it.
 """
 import os
 import pathlib
@@ -93,6 +94,35 @@ def _check_named_files(path, defines):
             raise InputError("%s: %s is not a regular file (a FIFO or a device)" % (path, full))
 
 
+MAX_XML_DEPTH = 100   # element nesting a scene XML may have (Mitsuba's recursive parser crashed at 20000)
+
+
+def _check_structure(path):
+    """Refuse, before Mitsuba parses it, an XML nested deeper than ``MAX_XML_DEPTH`` and a film whose
+    literal width or height is < 1 (Mitsuba reports only a field of view out of range). An XML that
+    expat cannot parse is left to Mitsuba, which names the line."""
+    from xml.parsers import expat
+    parser, stack = expat.ParserCreate(), []
+
+    def start(tag, attrs):
+        stack.append(tag)
+        if len(stack) > MAX_XML_DEPTH:
+            raise InputError("%s: line %d: elements nested %d deep, over the limit of %d"
+                             % (path, parser.CurrentLineNumber, len(stack), MAX_XML_DEPTH))
+        name, value = attrs.get("name"), attrs.get("value", "")
+        if tag == "integer" and name in ("width", "height") and stack[-2:-1] == ["film"] \
+                and re.fullmatch(r"\s*-?\d+\s*", value) and int(value) < 1:
+            raise InputError("%s: line %d: film: field '%s': %s must be >= 1"
+                             % (path, parser.CurrentLineNumber, name, value.strip()))
+    parser.StartElementHandler = start
+    parser.EndElementHandler = lambda tag: stack.pop()
+    try:
+        with open(path, "rb") as f:
+            parser.ParseFile(f)
+    except expat.ExpatError:
+        pass
+
+
 def _bad_vol_file(path, defines):
     """The error of the first .vol file named in a scene XML whose header does not read, or None."""
     from optical_models.io.volume_formats import read_vol_header
@@ -108,6 +138,7 @@ def load_scene(path, defines=None):
     """Load a Mitsuba scene XML; ``defines`` maps $name parameters to values."""
     import mitsuba as mi
     path = regular_file(path, "scene file")
+    _check_structure(path)
     _check_named_files(path, defines)
     try:
         return mi.load_file(str(path), **(defines or {}))
