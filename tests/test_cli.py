@@ -371,6 +371,9 @@ def test_mitsuba_media_with_bad_values(tmp_path, capsys):
     nan = scene_file(tmp_path, "nan.xml", medium='<medium type="heterogeneous" name="interior"><volume '
                      'type="gridvolume" name="sigma_t"><string name="filename" value="nan.vol"/></volume></medium>')
     refused(capsys, "render", nan, "-o", out, fragments=("nan.xml", "HeterogeneousMedium", "[1, 0, 1, 0]", "nan"))
+    rgb = scene_file(tmp_path, "rgb.xml", medium='<medium type="homogeneous" name="interior"><rgb name="albedo" '
+                     'value="0.5, 2, 0.5"/></medium>')   # Mitsuba: "Invalid RGB reflectance value", no field
+    refused(capsys, "render", rgb, "-o", out, fragments=("rgb.xml", "field 'albedo': 0.5, 2, 0.5 must be in [0, 1]"))
     assert not out.exists()
 
 

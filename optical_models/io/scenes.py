@@ -98,9 +98,11 @@ MAX_XML_DEPTH = 100   # element nesting a scene XML may have (Mitsuba's recursiv
 
 
 def _check_structure(path):
-    """Refuse, before Mitsuba parses it, an XML nested deeper than ``MAX_XML_DEPTH`` and a film whose
-    literal width or height is < 1 (Mitsuba reports only a field of view out of range). An XML that
-    expat cannot parse is left to Mitsuba, which names the line."""
+    """Refuse, before Mitsuba parses it, an XML nested deeper than ``MAX_XML_DEPTH``, a film whose
+    literal width or height is < 1 (Mitsuba reports only a field of view out of range) and a medium's
+    rgb sigma_t < 0 or albedo outside [0, 1] (Mitsuba names neither; floats are checked
+    after loading, by ``app.render.check_scene``). An XML that expat cannot
+    parse is left to Mitsuba, which names the line."""
     from xml.parsers import expat
     parser, stack = expat.ParserCreate(), []
 
@@ -114,6 +116,16 @@ def _check_structure(path):
                 and re.fullmatch(r"\s*-?\d+\s*", value) and int(value) < 1:
             raise InputError("%s: line %d: film: field '%s': %s must be >= 1"
                              % (path, parser.CurrentLineNumber, name, value.strip()))
+        if tag == "rgb" and name in ("sigma_t", "albedo") and stack[-2:-1] == ["medium"]:
+            try:
+                numbers = [float(v) for v in re.split(r"[\s,]+", value.strip())]
+            except ValueError:
+                return   # a $parameter, or left to the medium
+            bad = [v for v in numbers if not v >= 0 or (name == "albedo" and v > 1)]
+            if bad:   # Mitsuba's homogeneous medium said only "Invalid RGB reflectance value"
+                raise InputError("%s: line %d: medium: field '%s': %s must be %s"
+                                 % (path, parser.CurrentLineNumber, name, value.strip(),
+                                    "in [0, 1]" if name == "albedo" else "finite and >= 0"))
     parser.StartElementHandler = start
     parser.EndElementHandler = lambda tag: stack.pop()
     try:
