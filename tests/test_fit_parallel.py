@@ -109,3 +109,32 @@ def test_fit_with_two_workers_follows_the_serial_fit(ray_runtime, optimiser):
     assert rel(two.values[key], one.values[key]) < RTOL
     assert rel(two.images, one.images) < RTOL
     assert two.timings["renders"] == one.timings["renders"]   # no render more than in one process
+
+
+def test_an_actor_that_cannot_build_its_scene_is_refused_in_one_line(ray_runtime, tmp_path):
+    scene, sensors, key, serial, x, target = problem()
+    missing = str(tmp_path / "gone.xml")   # the actor loads the scene itself
+    with pytest.raises(InputError, match="gone.xml"):
+        ViewPool(missing, [0], None, [key], target[:1], 0, 1)
+
+
+def _cli(argv):
+    import argparse
+    from optical_models.app.fit_cli import add_fit_parser
+    parser = argparse.ArgumentParser()
+    add_fit_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["fit"] + argv)
+    return args.func(args)
+
+
+def test_cli_workers_options_are_checked_before_any_work(tmp_path):
+    path = tmp_path / "tiny.npy"
+    np.save(path, np.full((4, 4, 4), 0.1, np.float32))
+    out = str(tmp_path / "o")
+    with pytest.raises(InputError, match="--address: does not apply without --workers"):
+        _cli(["--volume", str(path), "--targets", "a.exr", "--address", "HOST:6379", "-o", out])
+    with pytest.raises(InputError, match="--workers: does not apply to --render-targets"):
+        _cli(["--volume", str(path), "--render-targets", "2", "--workers", "2", "-o", out])
+    with pytest.raises(SystemExit):   # argparse: not a positive integer
+        _cli(["--volume", str(path), "--targets", "a.exr", "--workers", "0", "-o", out])
+    assert not (tmp_path / "o").exists()

@@ -65,9 +65,17 @@ class ViewActor:
         from optical_models.fitting.fit import differentiable_integrator
         from optical_models.fitting.views import load_views
         cluster.worker_setup(variant)
-        scene, sensors = load_views(scene, sensors)
-        self.renderer = SceneRenderer(scene, keys, sensors, differentiable_integrator(scene, model), spp)
-        self.first, self.targets = int(first), np.asarray(targets, np.float32)
+        self.first, self.targets, self.refused = int(first), np.asarray(targets, np.float32), None
+        try:
+            scene, sensors = load_views(scene, sensors)
+            self.renderer = SceneRenderer(scene, keys, sensors, differentiable_integrator(scene, model), spp)
+        except InputError as e:   # kept for ``ready`` (Ray reports a failed __init__ only as a dead actor)
+            self.refused = e
+
+    def ready(self):
+        """Raises the InputError that stopped this actor's set-up, if one did."""
+        if self.refused is not None:
+            raise self.refused
 
     def _at(self, spp, seed):
         self.renderer.spp = int(spp)
@@ -144,7 +152,7 @@ class ViewPool(ImageMap):
         self.actors = [actor.remote(mi.variant(), scene, sensors[first:first + count], model, self.keys,
                                     self.spp, first, target[first:first + count]) for first, count in self.blocks]
         try:
-            _gather([a.renders.remote() for a in self.actors])   # built, or the reason why not
+            _gather([a.ready.remote() for a in self.actors])   # built, or the reason why not
         except BaseException:
             self.close()
             raise
