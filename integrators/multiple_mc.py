@@ -10,29 +10,12 @@ import drjit as dr
 import mitsuba as mi
 from mitsuba.ad.integrators.common import RBIntegrator, mis_weight
 
-from optical_models.errors import InputError
 from .media import parameter_state, scene_media
 from .mc_tracking import Media, free_flight, medium_interaction, transmittance
-from .params import register_integrator
+from .params import read_number, register_integrator
 
+NAME = "dvr_multiple_mc"
 UNBOUNDED = 0xffffffff
-
-
-def _integer(props, field, default, lo):
-    value = props.get(field, default)
-    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
-        raise InputError("integrator dvr_multiple_mc: field '%s': %r must be an integer >= %d%s"
-                         % (field, value, lo, " (or -1: unbounded)" if field == "max_depth" else ""))
-    return value
-
-
-def _number(props, field, default, lo, open_lo=False):
-    value = props.get(field, default)
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value == value and value != float("inf")
-    if not ok or (value <= lo if open_lo else value < lo):
-        raise InputError("integrator dvr_multiple_mc: field '%s': %r must be a finite number %s %g"
-                         % (field, value, ">" if open_lo else ">=", lo))
-    return float(value)
 
 
 class MultipleMCIntegrator(RBIntegrator):
@@ -90,12 +73,12 @@ class MultipleMCIntegrator(RBIntegrator):
     """
 
     def __init__(self, props):
-        max_depth = _integer(props, "max_depth", -1, -1)
-        _integer(props, "rr_depth", 5, 1)
+        max_depth = int(read_number(props, NAME, "max_depth", -1, int, lo=-1, hint=" (or -1: unbounded)"))
+        read_number(props, NAME, "rr_depth", 5, int, lo=1)
         super().__init__(props)
         self.max_depth = UNBOUNDED if max_depth == -1 else max_depth
-        self.majorant_resolution = _integer(props, "majorant_resolution", 16, 1)
-        self.majorant_margin = _number(props, "majorant_margin", 0.05, 0.0)
+        self.majorant_resolution = int(read_number(props, NAME, "majorant_resolution", 16, int, lo=1))
+        self.majorant_margin = read_number(props, NAME, "majorant_margin", 0.05, lo=0)
         self._cache = {}
         self._sensor_medium = None
 
@@ -262,4 +245,4 @@ class MultipleMCIntegrator(RBIntegrator):
 
 
 def register():
-    register_integrator("dvr_multiple_mc", MultipleMCIntegrator)
+    register_integrator(NAME, MultipleMCIntegrator)
