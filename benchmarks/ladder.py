@@ -1,7 +1,8 @@
 """Benchmark of the deterministic ladder: ``python -m benchmarks.ladder [--size N]``.
 
 Every rung on neghip 64³ (field + a transfer function, dvr medium) and on the
-smoke 111x222x112 (density as sigma_t, Mitsuba's heterogeneous medium), 256x256,
+smoke 111x222x112 (density as sigma_t, Mitsuba's heterogeneous medium), 128x128
+(at 256x256 it had not finished neghip after 36 min at the shared machine's load 15),
 beside Mitsuba's volpath max_depth=1 (vs dvr_absorption) and max_depth=2 (vs
 dvr_single_scatter with shadows) at equal error.
 
@@ -69,7 +70,8 @@ SS_SERIES = {   # (shadow_mode, voxel/step, cache_resolution (0: the grid's)) ->
     "neghip": {("cache", 2, 0): (1, 4, 16, 64), ("cache", 2, 128): (4, 16, 64), ("exact", 1, 0): (1, 4, 16),
                ("exact", 2, 0): (1, 4)},
     "smoke": {("cache", 2, 0): (1, 4, 16, 64), ("exact", 1, 0): (1, 4, 16), ("exact", 2, 0): (1, 4)}}
-SIZE = 256
+SIZE = 128
+TARGET_SIZE = 256                                 # the 128³ emission+absorption target's image
 
 
 def render(scene, integ, spp, seed):
@@ -300,7 +302,8 @@ def target_128():
     vol = om.load_volume(str(DATA / "hydrogen_atom_128x128x128_uint8.raw"))
     tf = om.TransferFunction(x=[0, 20, 80, 255], tau=[0, 0.05, 0.3, 1.0], albedo=0.8,
                              emission=[[0, 0, 0], [0.2, 0.4, 1.0], [1.0, 0.6, 0.2], [1, 1, 1]], field_range=(0, 255))
-    scene = mi.load_dict(om.scene_for_volume(vol, transfer_function=tf, width=SIZE, height=SIZE, spp=1))
+    scene = mi.load_dict(om.scene_for_volume(vol, transfer_function=tf, width=TARGET_SIZE, height=TARGET_SIZE,
+                                             spp=1))
     return {q: min(setup + t for _, _, setup, t in timed(scene, "dvr_emission_absorption", (1, 1, 1), 0,
                                                          quadrature=q))
             for q in ("riemann", "exact", "linear")}
@@ -366,7 +369,7 @@ def print_table(rows, equal, refs, t128, mem):
                     label, "%.3f s" % s["time_s_at_volpath_error"] if s["time_s_at_volpath_error"] else "-",
                     "%.5f" % s["time_ratio_ours_over_volpath"] if s["time_ratio_ours_over_volpath"] else "-",
                     s["how"]))
-    print("dvr_emission_absorption 128^3 @%d^2 warm:" % SIZE, {k: round(v, 3) for k, v in t128.items()},
+    print("dvr_emission_absorption 128^3 @%d^2 warm:" % TARGET_SIZE, {k: round(v, 3) for k, v in t128.items()},
           "target <= 0.5 s")
     print("adjoint peak RSS [MiB] by steps:", mem)
 
@@ -374,7 +377,7 @@ def print_table(rows, equal, refs, t128, mem):
 def main():
     global SIZE
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", type=int, default=SIZE, help="image width = height (default 256)")
+    parser.add_argument("--size", type=int, default=SIZE, help="image width = height (default %d)" % SIZE)
     SIZE = parser.parse_args().size
     import optical_models as om
     om.use()
@@ -398,7 +401,7 @@ def main():
               "references": refs, "rows": rows, "equal_error": equal,
               "emission_absorption_128cubed_warm_s": t128, "target_128cubed_s": 0.5,
               "adjoint_peak_rss_mib_by_steps": mem, "total_benchmark_s": time.time() - t0}
-    out = HERE if SIZE == 256 else pathlib.Path("/tmp/ladder_%d" % SIZE)
+    out = HERE if SIZE == 128 else pathlib.Path("/tmp/ladder_%d" % SIZE)
     write_results("ladder", result, out)
     chart(rows, equal, refs, out)
     print_table(rows, equal, refs, t128, mem)
