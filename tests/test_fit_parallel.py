@@ -47,6 +47,44 @@ def problem(model="dvr_emission_absorption"):
     return scene, sensors, key, serial, x, serial.render(truth, 0)
 
 
+XML = """<scene version="3.0.0">
+  <integrator type="dvr_emission_absorption"><float name="rr_threshold" value="0"/></integrator>
+  %s
+  <shape type="cube">
+    <bsdf type="null"/>
+    <medium type="dvr" name="interior">
+      <volume type="gridvolume" name="sigma_t"><string name="filename" value="tiny.vol"/></volume>
+      <float name="albedo" value="0.8"/>
+    </medium>
+  </shape>
+  <emitter type="constant"><rgb name="radiance" value="0.1"/></emitter>
+</scene>"""
+SENSOR = """<sensor type="perspective"><float name="fov" value="30"/>
+    <transform name="to_world"><lookat origin="%s" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="%d"/><integer name="height" value="%d"/>
+      <string name="pixel_format" value="rgb"/><rfilter type="box"/></film>
+    <sampler type="independent"><integer name="sample_count" value="1"/></sampler></sensor>"""
+
+
+def xml_problem(folder):
+    """(XML path, sensor indices, ...) as ``problem``: an unnamed cube, so keys carry object ids."""
+    rng = np.random.default_rng(5)
+    om.save_volume(folder / "tiny.vol", om.Volume(rng.uniform(0.2, 1.0, (6, 6, 6)).astype(np.float32),
+                                                  spacing=(2 / 6,) * 3, origin=(-1, -1, -1)))
+    origins = [V.orbit_origin(np.zeros(3), np.sqrt(3), v) for v in V.orbit_views(VIEWS)]
+    path = folder / "scene.xml"
+    path.write_text(XML % "\n  ".join(SENSOR % (", ".join("%.6f" % c for c in o), SIZE, SIZE) for o in origins))
+    loaded, loaded_sensors = V.load_views(str(path))
+    key, = F.resolve_keys(mi.traverse(loaded), ["sigma_t"])
+    assert key.startswith("object_")   # the case that needs the actors to find their own keys
+    serial = SceneRenderer(loaded, [key], loaded_sensors)
+    return str(path), list(range(VIEWS)), key, serial, serial.values(), serial.render(serial.values(), 0)
+
+
+def position(serial, key):
+    return list(mi.traverse(serial.scene).keys()).index(key)
+
+
 def rel(a, b):
     return float(np.linalg.norm(np.ravel(a) - np.ravel(b)) / np.linalg.norm(np.ravel(b)))
 
@@ -74,7 +112,7 @@ def test_pool_products_and_loss_gradient_equal_the_serial_ones(ray_runtime):
     rng = np.random.default_rng(1)
     w = rng.normal(size=target.shape).astype(np.float32)
     v = {key: rng.normal(size=x[key].shape).astype(np.float32)}
-    with ViewPool(scene, sensors, None, [key], target, 0, 2) as pool:
+    with ViewPool(scene, sensors, None, [key], [position(serial, key)], target, 0, 2) as pool:
         assert pool.blocks == [(0, 2), (2, 2)]
         np.testing.assert_array_equal(pool.render(x, 3), serial.render(x, 3))
         np.testing.assert_array_equal(pool.jvp(x, 3, v), serial.jvp(x, 3, v))
@@ -93,12 +131,16 @@ def test_pool_products_and_loss_gradient_equal_the_serial_ones(ray_runtime):
             assert np.linalg.norm(gs[key]) > 0
 
 
-@pytest.mark.parametrize("optimiser", ["lbfgs", "lm"])
-def test_fit_with_two_workers_follows_the_serial_fit(ray_runtime, optimiser):
-    """Same loss history (every evaluation), fitted values and render count as one process."""
-    scene, sensors, key, serial, x, target = problem()
-    # LM on a 2^3 grid (8 unknowns: the dense Jacobian, QR), L-BFGS on the full 8^3 one
-    start = np.full((2, 2, 2, 1) if optimiser == "lm" else x[key].shape, 0.05, np.float32)
+# the LM case takes 18-30 s at load 12-15 (the project's mark for slow); its pieces (images, J v,
+# the dense Jacobian) are compared in the default suite above
+@pytest.mark.parametrize("optimiser", ["lbfgs", pytest.param("lm", marks=pytest.mark.slow)])
+def test_fit_with_two_workers_follows_the_serial_fit(ray_runtime, optimiser, tmp_path):
+    """Same loss history (every evaluation), fitted values and render count as one process.
+
+    L-BFGS on a scene XML (the actors load the file; its cube is unnamed) and the full grid;
+    LM on the generated scene dict and a 2^3 grid (8 unknowns: the dense Jacobian, QR)."""
+    scene, sensors, key, serial, x, target = problem() if optimiser == "lm" else xml_problem(tmp_path)
+    start = np.full((2, 2, 2, 1), 0.05, np.float32) if optimiser == "lm" else np.full(x[key].shape, 0.3, np.float32)
     kwargs = dict(params={"sigma_t": start}, optimiser=optimiser, max_steps=2, progress=False)
     one = F.fit(scene, list(target), sensors, **kwargs)
     two = F.fit(scene, list(target), sensors, workers=2, **kwargs)
@@ -106,7 +148,8 @@ def test_fit_with_two_workers_follows_the_serial_fit(ray_runtime, optimiser):
     assert len(two.history) == len(one.history)
     for a, b in zip(two.history, one.history):
         assert abs(a["loss"] - b["loss"]) <= RTOL * abs(b["loss"])
-    assert rel(two.values[key], one.values[key]) < RTOL
+    (fitted_two,), (fitted_one,) = two.values.values(), one.values.values()   # an XML's keys change per load
+    assert rel(fitted_two, fitted_one) < RTOL
     assert rel(two.images, one.images) < RTOL
     assert two.timings["renders"] == one.timings["renders"]   # no render more than in one process
 
@@ -115,7 +158,7 @@ def test_an_actor_that_cannot_build_its_scene_is_refused_in_one_line(ray_runtime
     scene, sensors, key, serial, x, target = problem()
     missing = str(tmp_path / "gone.xml")   # the actor loads the scene itself
     with pytest.raises(InputError, match="gone.xml"):
-        ViewPool(missing, [0], None, [key], target[:1], 0, 1)
+        ViewPool(missing, [0], None, [key], [position(serial, key)], target[:1], 0, 1)
 
 
 def _cli(argv):

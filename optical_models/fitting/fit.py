@@ -236,8 +236,9 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
         views = contextlib.nullcontext(renderer)
     else:
         from optical_models.fitting.parallel import ViewPool
-        views = ViewPool(described[0], described[1] or list(range(len(sensors))), model, keys, target,
-                         spp, workers, address)
+        order = list(mi.traverse(scene).keys())
+        views = ViewPool(described[0], described[1] or list(range(len(sensors))), model, keys,
+                         [order.index(k) for k in keys], target, spp, workers, address)
     with views as renderer:   # the same Run on either: SceneRenderer here, or the pool's actors
         renderer.fresh_seeds = stochastic and optimiser == "adam"
         renderer._next_seed = int(seed)

@@ -32,6 +32,8 @@ optimiser state (the values travel with every call). An ``InputError`` raised in
 its scene does not load) is raised here as itself; an actor whose process dies fails the fit in
 one line naming the cause (actors are not restarted).
 """
+import re
+
 import numpy as np
 
 from optical_models.errors import InputError
@@ -59,7 +61,7 @@ def data_loss(images, targets, loss, scale):
 class ViewActor:
     """One block of views of a fit, with its own scene, sensors, integrator and targets."""
 
-    def __init__(self, variant, scene, sensors, model, keys, spp, first, targets):
+    def __init__(self, variant, scene, sensors, model, keys, positions, spp, first, targets):
         from optical_models import cluster
         from optical_models.fitting.bridge import SceneRenderer
         from optical_models.fitting.fit import differentiable_integrator
@@ -68,7 +70,9 @@ class ViewActor:
         self.first, self.targets, self.refused = int(first), np.asarray(targets, np.float32), None
         try:
             scene, sensors = load_views(scene, sensors)
-            self.renderer = SceneRenderer(scene, keys, sensors, differentiable_integrator(scene, model), spp)
+            self.own = dict(zip(keys, _own_keys(scene, keys, positions)))
+            self.renderer = SceneRenderer(scene, list(self.own.values()), sensors,
+                                          differentiable_integrator(scene, model), spp)
         except InputError as e:   # kept for ``ready`` (Ray reports a failed __init__ only as a dead actor)
             self.refused = e
 
@@ -81,22 +85,29 @@ class ViewActor:
         self.renderer.spp = int(spp)
         return int(seed) + self.first
 
+    def _mine(self, values):
+        """The driver's keys -> this scene's keys (they differ in the ids of unnamed objects)."""
+        return {self.own[k]: v for k, v in values.items()}
+
+    def _theirs(self, grads):
+        return {k: grads[own] for k, own in self.own.items()}
+
     def render(self, values, seed, spp):
-        return self.renderer.render(values, self._at(spp, seed))
+        return self.renderer.render(self._mine(values), self._at(spp, seed))
 
     def jvp(self, values, seed, spp, tangents):
-        return self.renderer.jvp(values, self._at(spp, seed), tangents)
+        return self.renderer.jvp(self._mine(values), self._at(spp, seed), self._mine(tangents))
 
     def vjp(self, values, seed, spp, cotangent):
-        return self.renderer.vjp(values, self._at(spp, seed), cotangent)
+        return self._theirs(self.renderer.vjp(self._mine(values), self._at(spp, seed), cotangent))
 
     def jacobian(self, values, seed, spp):
-        return self.renderer.jacobian(values, self._at(spp, seed))
+        return self.renderer.jacobian(self._mine(values), self._at(spp, seed))
 
     def loss(self, values, seed, spp, loss, scale):
         """This block's data term (its image cotangent is kept for ``gradient`` at the same point)."""
         at = self._at(spp, seed)
-        value, cotangent = data_loss(self.renderer.render(values, at), self.targets, loss, scale)
+        value, cotangent = data_loss(self.renderer.render(self._mine(values), at), self.targets, loss, scale)
         self._last = (_stamp(values, seed, spp, loss, scale), cotangent)
         return value
 
@@ -105,11 +116,27 @@ class ViewActor:
         at = self._at(spp, seed)
         stamp, cotangent = getattr(self, "_last", (None, None))
         if stamp != _stamp(values, seed, spp, loss, scale):
-            cotangent = data_loss(self.renderer.render(values, at), self.targets, loss, scale)[1]
-        return self.renderer.vjp(values, at, cotangent)
+            cotangent = data_loss(self.renderer.render(self._mine(values), at), self.targets, loss, scale)[1]
+        return self._theirs(self.renderer.vjp(self._mine(values), at, cotangent))
 
     def renders(self):
         return self.renderer.renders
+
+
+def _own_keys(scene, keys, positions):
+    """The traversal keys of this process's copy of the scene at the driver's ``positions``.
+
+    Unnamed objects are keyed by an id that differs between processes (``object_94425...``);
+    the traversal order does not, and the keys must agree once the ids are set aside.
+    """
+    import mitsuba as mi
+    order = list(mi.traverse(scene).keys())
+    own = [order[i] if 0 <= i < len(order) else None for i in positions]
+    for k, mine in zip(keys, own):
+        if mine is None or re.sub(r"object_\d+", "object", mine) != re.sub(r"object_\d+", "object", k):
+            raise InputError("parameter %r: the worker's scene has %r in its place (the scene differs between "
+                             "processes)" % (k, mine))
+    return own
 
 
 def _stamp(values, *args):
@@ -134,11 +161,13 @@ class ViewPool(ImageMap):
 
     scene, sensors: a scene dict or XML path, and one sensor dict or scene-sensor index per view.
     model:   integrator name (None: each actor's scene's integrator).
+    keys, positions: the traversal keys fitted and their places in the traversal order (the
+             actors find their own keys there: unnamed objects' ids differ between processes).
     target:  the target images [N, h, w, C]; each actor keeps its block.
     workers: actor count (contiguous blocks of views, ``blocks``); address: a Ray cluster or None.
     """
 
-    def __init__(self, scene, sensors, model, keys, target, spp, workers, address=None):
+    def __init__(self, scene, sensors, model, keys, positions, target, spp, workers, address=None):
         import mitsuba as mi
         import ray
         from optical_models import cluster
@@ -150,7 +179,8 @@ class ViewPool(ImageMap):
         actor = ray.remote(ViewActor).options(**cluster.worker_options(workers))
         scene, sensors = ray.put(portable(scene)), portable(list(sensors))
         self.actors = [actor.remote(mi.variant(), scene, sensors[first:first + count], model, self.keys,
-                                    self.spp, first, target[first:first + count]) for first, count in self.blocks]
+                                    list(positions), self.spp, first, target[first:first + count])
+                       for first, count in self.blocks]
         try:
             _gather([a.ready.remote() for a in self.actors])   # built, or the reason why not
         except BaseException:
