@@ -15,7 +15,11 @@ Grid: ``resolution = "n n nz"``, n lateral voxels over the slab's width (LATERAL
 laterally uniform) and nz across its thickness (the swept knob). Widths (in thicknesses) are
 chosen per case: the thin case needs >= 20 (at mu0 = mu = 0.1 the sun's and the camera's rays
 cross 10 thicknesses laterally through the slab), the others less (their light is spent within a
-few thicknesses). ``--sensitivity`` measures the result's dependence on width and lateral voxels.
+few thicknesses). MCML is the exception: its light diffuses sideways, and with 3 lateral voxels
+the grid's side faces (vacuum) leak multiply scattered light that an infinite slab keeps: S8 at
+nz 8 (with delta-M; measured with this module's run_config): diffuse R -7.5 / -2.7 / -2.2% at widths 8 / 24 / 64 thicknesses (7 lateral
+voxels at width 8: -3.7%), total T -1.8 / -1.0 / -0.9%; so MCML uses width 64.
+``--sensitivity`` measures the result's dependence on width and lateral voxels.
 The medium is the project's ``dvr`` medium with constant coefficients (the grid solvers fail on
 Mitsuba's ``homogeneous`` medium at commits 922de90 and b90991a: grid resampling cannot shape its width-1
 lookups). The thick case marches with step_size 0.25 (world units, thickness 1000): the
@@ -29,6 +33,7 @@ configuration with one measurement renders it twice. The renders are determinist
 jitter (1 spp, 4x4 pixels; the slab is laterally uniform), so the cold value is kept.
 
 Run:  python -m benchmarks.grid_slab [--cases thin,thick,mcml] [--sensitivity]
+(a case not in --cases keeps its previous results, marked ``measured_at`` their commit)
 Writes benchmarks/results/grid_slab.json and benchmarks/charts/grid_slab.png.
 """
 import argparse
@@ -44,25 +49,25 @@ LATERAL = 3
 CASES = {
     "thin": dict(tau0=1 / 32, albedo=0.2, g=0.0, mu0=0.1, width=40.0, nz=(4, 16), step=0.0),
     "thick": dict(tau0=32.0, albedo=1.0, g=0.0, mu0=0.1, width=8.0, nz=(32, 64, 128), step=0.25),
-    "mcml": dict(tau0=2.0, albedo=0.9, g=0.75, mu0=1.0, width=8.0, nz=(8, 16, 32), step=0.0),
+    "mcml": dict(tau0=2.0, albedo=0.9, g=0.75, mu0=1.0, width=64.0, nz=(8, 16, 32), step=0.0),
 }
 FLUX_SPP, FLUX_BATCHES = 512, 4   # se ~0.5% of T (irradiancemeter direction sampling)
-# (label, plugin, params, per case: "all" of its nz, "first" only, or absent). S2/S6 at one nz and
-# MCML's S8 at one nz keep the run near 10 minutes (the harness re-solves for every measurement;
-# MCML's S_N results do not depend on the order: measured R +39.9/+40.1/+44.6/+45.4% for S2-S8).
+# (label, plugin, params, per case: "all" of its nz, "first" only, or absent). S2/S6 at one nz keep
+# the run shorter (the harness re-solves for every measurement); S8 runs at every nz (the MCML
+# target is S8 at nz <= 32).
 ALL = {"thin": "all", "thick": "all", "mcml": "all"}
 SERIES = [("zonal", "dvr_zonal", {}, ALL),
           ("S2", "dvr_discrete_ordinates", {"order": 2}, {"thin": "first", "thick": "first"}),
           ("S4", "dvr_discrete_ordinates", {"order": 4}, ALL),
           ("S6", "dvr_discrete_ordinates", {"order": 6}, {"thin": "first", "thick": "first"}),
-          ("S8", "dvr_discrete_ordinates", {"order": 8}, dict(ALL, mcml="first")),
+          ("S8", "dvr_discrete_ordinates", {"order": 8}, ALL),
           ("P1", "dvr_pn", {"order": 1}, ALL),
           ("P3", "dvr_pn", {"order": 3}, ALL)]
 # (case, series label, [(width, lateral)]) at the case's second nz, last measurement only
 # (thick: P1, whose solves converge; S_N stops at 200 source iterations there)
 SENSITIVITY = [("thin", "S4", [(24.0, 3), (40.0, 3), (80.0, 3), (40.0, 9)]),
                ("thick", "P1", [(4.0, 3), (8.0, 3), (16.0, 3), (8.0, 5)]),
-               ("mcml", "S4", [(4.0, 3), (8.0, 3), (16.0, 3)])]
+               ("mcml", "S8", [(8.0, 3), (24.0, 3), (64.0, 3), (8.0, 7)])]
 TIMING = ("cold_s: the first measurement of a configuration (compilation, tables, solve); warm_s: the "
           "other measurements (the harness rebuilds the scene: grid resampling + solve + render, compile "
           "excluded; a one-measurement configuration is rendered twice); solve_s: their solution.solve_time")
@@ -226,6 +231,14 @@ def print_table(result, log=print):
             p["case"], p["label"], p["nz"], p["width"], p["lateral"], x["quantity"], x["value"], 100 * x["rel_err"]))
 
 
+def _previous():
+    """The committed results file, or {}."""
+    import json
+    import pathlib
+    path = pathlib.Path(__file__).parent / "results" / "grid_slab.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="thin,thick,mcml")
@@ -241,6 +254,10 @@ def main(argv=None):
     result = dict(meta, cases={})
     for name in a.cases.split(","):
         result["cases"][name] = run_case(name, print)
+    previous = _previous()
+    for name, case in previous.get("cases", {}).items():     # cases not rerun keep their own commit
+        if name not in result["cases"]:
+            result["cases"][name] = dict(case, measured_at=case.get("measured_at", previous.get("git_commit")))
     if a.sensitivity:
         result["sensitivity"] = run_sensitivity(print)
     result["total_s"] = time.perf_counter() - t0

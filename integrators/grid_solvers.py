@@ -1,6 +1,6 @@
 """Multiple scattering from a grid solve, rendered through the ray-march core.
 
-    g(X, ω) = E(X) + S_1(X, ω) + S_ms(X)
+    g(X, ω) = E(X) + S_1(X, ω) + S_ms(X, ω)
 
 E = C·tau and the single-scattering source S_1 = a·tau·p·L·T_light (eq14) are
 the ladder's own terms (``terms.SingleScatter``: exact shadow feelers or the
@@ -12,26 +12,33 @@ trilinearly:
   ``dvr_discrete_ordinates``  S_N sweeps, ``order`` N (``solvers.ordinates``)
   ``dvr_pn``                  spherical harmonics P_N, ``order`` N (``solvers.harmonics``)
 
-S_ms = S - S_1,grid, where S is the solver's in-scattered source and S_1,grid
-its own (voxel-averaged) single scattering of the lights and the sky, so the
-sharp single-scattering detail never depends on the grid resolution. The grid
-stores the multiply scattered *radiance* L_ms = S_ms / (a·tau) (angular mean),
-which is smooth, and the march multiplies it by the full-resolution a·tau at
-each sample: S_ms(X) = a(X)·tau(X)·L_ms(X). (Interpolating S_ms itself would
-smear scattered light from coarse cells into the empty space around thin
-structures.) Cells with no scatterers take L_ms from their neighbours. For an
-anisotropic phase function (mean cosine g1) and a solver that resolves angles
-(discrete ordinates: the collided net flux J_ms) the grid also stores the first
-moment L_ms1 = 3·g1·J_ms/4π and S_ms(X, ω) = a·tau·(L_ms0 + ω·L_ms1) (the P1
-form of the collided radiance, exact in g1); zonal and P-N store the angular
-mean only. (MCML slab, g = 0.75, S4: diffuse R +40% -> -29%, total T -26% -> -5%.)
+The solve runs on the delta-M scaled medium (``optical_models.solvers.delta_m``:
+forward peak f = chi_{L+1} of the phase function removed, sigma_t' = (1 - a f)·sigma_t,
+a' = (1 - f)·a/(1 - a f), the truncated phase function; L = N/2 for S_N, 1 for P1
+(delta-Eddington), 3 for SP3, 0 for zonal, the similarity relation f = g). The grid stores
+the moments of the multiply scattered *radiance*, not of the source: the spherical-harmonic
+moments c_lm of the scaled solve's collided radiance (S_N: projected from its ordinates, up to
+l = N/2; P-N: fluence and net flux, l <= 1; zonal: l = 0), times the *unscaled* phase moments
+g_l, plus, per point or directional light, the fluence phi'_d - phi_d that the scaled problem
+counts as unscattered although it went through the forward peak. The march evaluates
+
+    S_ms(X, ω) = a(X)·tau(X)·[Σ_lm g_l c_lm(X) Y_lm(ω) + Σ_j p(ω, ω_j)·(phi'_d - phi_d)_j(X)]
+
+with the medium's own phase function p and the full-resolution a·tau (Nakajima & Tanaka's
+correction in the renderer's terms: the first scattering is S_1, exact and unscaled; the
+peak light's scattering uses the exact p). Storing radiance keeps the field smooth:
+interpolating S_ms itself would smear scattered light from coarse cells into the empty space
+around thin structures. Cells with no scatterers take the moments from their neighbours.
+Measured (MCML slab, HG g = 0.75, ``python -m benchmarks.grid_slab --cases mcml``, width 64):
+S8 diffuse R -23.5% -> -2.2%, total T -5.1% -> -0.9%; P1 R +63% -> -14%; SP3 R +101% -> +7%;
+zonal R +163% -> +14% (width 8: +6%).
 
 The medium is resampled on ``resolution`` voxels along its longest axis
 (default: its own grid, at most 16), or on ``resolution = "nx ny nz"`` voxels
 (e.g. a wide thin slab), by 2x supersampling and block averaging.
 Lights: directional, point and constant (sky) emitters. The solution is
 cached per scene state (media and emitter parameter values) and re-solved
-only when they change; ``export`` writes L_ms as a Mitsuba .vol.
+only when they change; ``export`` writes the stored moments as a Mitsuba .vol.
 
 Gradients (mi.render, reverse and forward mode) flow through E, S_1, the
 attenuation, the local a·tau of S_ms and the solve itself: L_ms is the JAX
@@ -88,52 +95,62 @@ def fill_from_neighbours(values, valid):
     return jnp.where(valid, values, 0.0)
 
 
-def multiple_scatter(solution, g1=0.0):
-    """The multiply scattered radiance as [z, y, x, C] (isotropic) or [z, y, x, 4C] (jnp):
-    L_ms0 = (S - the solver's own single scattering of lights and sky) / (a·tau) >= 0 and, when the
-    solver resolves angles (``flux_ms``) and the phase function's mean cosine g1 != 0, the first
-    moment L_ms1 = 3·g1·J_ms/4π per channel (x, y, z), so that S_ms(ω) = a·tau·(L_ms0 + ω·L_ms1)
-    (the P1 form of the collided radiance through the exact g1). Cells without scatterers are
-    filled from their neighbours."""
-    import jax
-    import jax.numpy as jnp
-    m = solution.medium
-    s_ms = jnp.maximum(solution.scatter - solution.direct - solution.sky, 0.0)
-    scat = m.albedo * m.sigma_t
-    valid = jax.lax.stop_gradient(scat > 1e-6 * jnp.maximum(jnp.max(scat), 1e-30))
-    field = jnp.where(valid, s_ms / jnp.where(valid, scat, 1.0), 0.0)
-    if solution.flux_ms is not None and g1 != 0:
-        moment = 3 * g1 / (4 * np.pi) * jnp.moveaxis(solution.flux_ms, 0, -1)          # [z, y, x, C, 3]
-        field = jnp.concatenate([field, moment.reshape(moment.shape[:3] + (-1,))], -1)
-        valid = jnp.concatenate([valid, jnp.repeat(valid, 3, axis=-1)], -1)
-    return fill_from_neighbours(field, valid)
+def sh_basis(dirs, order):
+    """Dr.Jit's real spherical harmonics Y_k (``dr.sh_eval``) at unit directions [R, 3], numpy [R, (order+1)²]."""
+    d = np.asarray(dirs, np.float64).reshape(-1, 3)
+    with dr.suspend_grad():
+        y = dr.sh_eval(mi.Vector3f(d[:, 0], d[:, 1], d[:, 2]), order)
+    return np.stack([np.broadcast_to(np.array(v, np.float64).reshape(-1), (len(d),)) for v in y], 1)
+
+
+def grey_lights(lights):
+    """The solver lights with their first channel only, or None when a light is not grey."""
+    import dataclasses
+    out = []
+    for light in lights:
+        field = next(f.name for f in dataclasses.fields(light) if f.name in ("irradiance", "intensity", "radiance"))
+        v = np.ravel(np.asarray(getattr(light, field), np.float64))
+        if np.ptp(v) != 0:
+            return None
+        out.append(dataclasses.replace(light, **{field: v[:1]}))
+    return out
 
 
 class GridScatter:
-    """Source term S_ms(X, ω) = a(X)·tau(X)·(L_ms0(X) + ω·L_ms1(X)) >= 0: trilinear lookup of the
-    multiply scattered radiance grid over ``bbox`` (a [z, y, x, C] tensor, or [z, y, x, 4C] with the
-    first moment, see ``multiple_scatter``), times the full-resolution a·tau; ω = wi, the direction
-    the light propagates towards the sensor."""
+    """Source term S_ms(X, ω) = a(X)·tau(X)·(Σ_k v_k(X)·Y_k(ω) + Σ_j p(ω, ω_j)·v_j(X)) >= 0: trilinear
+    lookup over ``bbox`` of the moments v_k of the multiply scattered radiance and of the forward-peak
+    fluence v_j of the ``peaks`` lights (``delta_m.source_moments``: [z, y, x, C·(order+1)² + C·J]),
+    Y_k = dr.sh_eval(ω, order), p the medium's own phase function toward light j, times the
+    full-resolution a·tau; ω = wi, the direction the light propagates towards the sensor."""
 
-    def __init__(self, radiance, bbox, channels):
+    def __init__(self, radiance, bbox, channels, order, peaks=()):
         with dr.resume_grad():   # the march may be built under suspend_grad (a primal pass)
             self.texture = mi.Texture3f(radiance, use_accel=False)
-        self.channels, self.moment = channels, radiance.shape[-1] == 4 * channels
+        self.channels, self.order, self.peaks = channels, order, list(peaks)
         to_world = mi.ScalarAffineTransform4f().translate(bbox.min).scale(bbox.extents())
         self.to_local = mi.AffineTransform4f(to_world.inverse())
         self.bbox = mi.BoundingBox3f(mi.Point3f(bbox.min), mi.Point3f(bbox.max))
 
     def __call__(self, ctx, p, wi, sigma_t, albedo, emission, medium, active):
+        from optical_models.solvers.grid import DirectionalLight
         p = mi.Point3f(dr.detach(p))
         inside = mi.Bool(active) & self.bbox.contains(p)
         v = self.texture.eval(self.to_local @ p, inside)
-        nc = self.channels
+        nc, nsh = self.channels, (self.order + 1) ** 2
+        y = dr.sh_eval(dr.normalize(mi.Vector3f(dr.detach(wi))), self.order)
+        phases = []
+        for light in self.peaks:       # toward the light: -its propagation direction, or its position
+            if isinstance(light, DirectionalLight):
+                wo = mi.Vector3f(*[-float(c) for c in np.asarray(light.direction) / np.linalg.norm(light.direction)])
+            else:
+                wo = dr.normalize(mi.Point3f(*[float(c) for c in light.position]) - p)
+            phases.append(_terms.phase_value(ctx, medium, p, dr.detach(wi), wo, inside))
+        base = nc * nsh
 
-        def radiance(c):
-            if not self.moment:
-                return v[c]
-            return v[c] + wi.x * v[nc + 3 * c] + wi.y * v[nc + 3 * c + 1] + wi.z * v[nc + 3 * c + 2]
-        s = mi.Spectrum(*[radiance(min(i, nc - 1)) for i in range(dr.size_v(mi.Spectrum))])
+        channels = [min(i, nc - 1) for i in range(dr.size_v(mi.Spectrum))]
+        s = mi.Spectrum(*[sum(v[c * nsh + k] * y[k] for k in range(nsh)) for c in channels])
+        for j, pv in enumerate(phases):
+            s += pv * mi.Spectrum(*[v[base + j * nc + c] for c in channels])
         return dr.select(inside, albedo * sigma_t * dr.maximum(s, 0), 0)
 
 
@@ -162,6 +179,11 @@ class GridSolverIntegrator(SingleScatter):
 
     orders, default_order, methods = (), None, ()
 
+    def angular(self):
+        """(delta-M truncation order of the solve, the most moments the gather can take from it):
+        zonal (0, 0), overridden by the solvers that resolve angles (``solvers.delta_m``)."""
+        return 0, 0
+
     def _medium(self, scene):
         media = _media.scene_media(scene)
         if len(media) != 1:
@@ -170,20 +192,33 @@ class GridSolverIntegrator(SingleScatter):
         return media[0]
 
     def _radiance(self, sigma_t, albedo, emission, primal=None):
-        """L_ms (jnp) of the fine samples: block average, solve, multiple_scatter. Differentiable
-        (the solvers' implicit adjoints); concrete inputs keep the Solution and may reuse ``primal``."""
+        """The gather's moments (jnp, ``delta_m.source_moments``) of the fine samples: block average,
+        delta-M scaling, solve. Differentiable (the solvers' implicit adjoints); concrete inputs keep
+        the Solution and may reuse ``primal``. A concrete grey medium under grey lights is solved on
+        one channel (a third of the sweeps' and walks' work) and the result repeated per channel."""
         import jax.numpy as jnp
-        from optical_models.solvers import grid
+        from optical_models.solvers import delta_m, grid
         if primal is not None and grid.concrete(sigma_t):
             return jnp.asarray(primal)
         spacing, origin, _ = self._geometry
+        lights, nc = self._lights, sigma_t.shape[-1]
+        grey = nc > 1 and grid.concrete(sigma_t) and grey_lights(lights) is not None and all(
+            bool(jnp.all(v == v[..., :1])) for v in (sigma_t, albedo, emission))
+        if grey:
+            sigma_t, albedo, emission, lights = sigma_t[..., :1], albedo[..., :1], emission[..., :1], grey_lights(lights)
         gm = grid.GridMedium(sigma_t, albedo, emission, spacing, origin).block_average(2)
-        solution = self.solve(gm, self._lights, self._phase)
+        f, phase = self._truncation
+        solution = self.solve(delta_m.scale_medium(gm, f), lights, phase)
         if grid.concrete(solution.scatter):
             self.solution = solution
             if not solution.converged:
                 warnings.warn("integrator %s: the grid solve did not converge (%s)" % (self.name, solution.summary()))
-        return multiple_scatter(solution, self._g1)
+        out = delta_m.source_moments(solution, gm if f else None, lights, self._phase,
+                                     lambda d: sh_basis(d, self._sh_order), self._sh_order, fill_from_neighbours)
+        if not grey:
+            return out
+        nsh = (self._sh_order + 1) ** 2        # channel-major moments, light-major peaks (source_moments)
+        return jnp.concatenate([jnp.tile(out[..., :nsh], nc), jnp.repeat(out[..., nsh:], nc, axis=-1)], -1)
 
     def solve_scene(self, scene):
         """The multiply scattered radiance L_ms of the scene's (single) medium as a [z, y, x, C]
@@ -199,8 +234,10 @@ class GridSolverIntegrator(SingleScatter):
         center = np.array(self._geometry[2].center(), np.float64).reshape(-1)
         self._lights = scene_lights(scene, self.name, center, self.emitter_samples)
         self._phase = phase_spec(medium)
-        from optical_models.solvers.grid import legendre_moments
-        self._g1 = float(legendre_moments(self._phase, 1)[1])
+        from optical_models.solvers import delta_m
+        self._sh_order = delta_m.stored_order(self._phase, self.angular()[1])
+        self._truncation = delta_m.truncation(self._phase, self.angular()[0])
+        self._peaks = delta_m.peak_lights(self._lights) if self._truncation[0] else []
         self._channels = int(samples[0].shape[-1])
         radiance = np.asarray(self._radiance(*(jnp.asarray(np.array(v)) for v in samples)), np.float32)
         self.radiance, self._state = mi.TensorXf(radiance), state
@@ -261,7 +298,8 @@ class GridSolverIntegrator(SingleScatter):
 
     def source(self, scene):
         radiance, bbox = self.solve_scene(scene)
-        return _terms.add(super().source(scene), GridScatter(radiance, bbox, self._channels))
+        return _terms.add(super().source(scene), GridScatter(radiance, bbox, self._channels, self._sh_order,
+                                                                   self._peaks))
 
     def marcher(self, scene):
         if self._cache[0] is scene and self._state != (id(scene), _state(scene)):
@@ -331,15 +369,17 @@ class Zonal(GridSolverIntegrator):
 """, 1e-5, 500, """\
 Max eq16: g(X_i) = E(X_i) + a(X_i)·Σ_j F_ij·g(X_j)·V_j/V_i, form factors F_ij by exchange areas
 (balanced to exact conservation). The zonal method is isotropic: it has no angular ``order``
-(the parameter is refused), and an anisotropic phase function's multiple scattering is treated
-as isotropic (a warning says so).
+(the parameter is refused). A forward-peaked phase function enters through delta-M at order 0
+(the similarity relation: f = g, so the scaled scattering is isotropic) and the gather's exact
+forward-peak term; a phase function with g <= 0 (blinn) is treated as isotropic (a warning
+says so).
 """)
     name = "dvr_zonal"
     default_tol, default_max_iter, methods = 1e-5, 500, ("auto", "fixed_point", "gmres")
 
     def solve(self, gm, lights, phase):
         from optical_models.solvers.zonal import solve_zonal
-        if phase != "isotropic":
+        if phase != "isotropic":     # delta-M at order 0 leaves a backward-peaked phase function (blinn) as it is
             warnings.warn("dvr_zonal: the zonal method (eq16) assumes isotropic scattering; the "
                           "multiple scattering of phase %r is treated as isotropic" % (phase,))
         return solve_zonal(gm, lights, **self.settings)
@@ -355,12 +395,15 @@ class DiscreteOrdinates(GridSolverIntegrator):
        - ``auto``, ``source_iteration`` or ``gmres`` (Default: ``auto``)
 """, 1e-4, 200, """\
 The transport equation (eq15) swept along the N(N+2) directions of the S_N set, in-scattering
-by the medium's phase function; the first angular moment of the collided radiance is kept for
-anisotropic phase functions. Ray effects at low order in thin media (a warning says so).
+by the delta-M truncated phase function (order N/2); the collided radiance's spherical-harmonic
+moments up to l = N/2 reach the gather. Ray effects at low order in thin media (a warning says so).
 """)
     name = "dvr_discrete_ordinates"
     orders, default_order, default_tol, default_max_iter = (2, 4, 6, 8), 4, 1e-4, 200
     methods = ("auto", "source_iteration", "gmres")
+
+    def angular(self):
+        return self.order // 2, self.order // 2    # LQn integrates Y_lm·Y_l'm' exactly up to l = N/2
 
     def solve(self, gm, lights, phase):
         from optical_models.solvers.ordinates import solve_ordinates
@@ -374,11 +417,16 @@ class SphericalHarmonics(GridSolverIntegrator):
        - 1 (P1, diffusion) or 3 (SP3) (Default: 1)
 """, 1e-5, 2000, """\
 The collided fluence of eq15 in the P1 (diffusion) or SP3 approximation, solved by
-preconditioned conjugate gradients; the phase function enters through its Legendre moments.
+preconditioned conjugate gradients; the phase function enters through its Legendre moments,
+delta-M scaled (P1: delta-Eddington, f = g²; SP3: f = g⁴); fluence and net flux (l <= 1)
+reach the gather.
 Diffusion is poor in thin or strongly absorbing media and near boundaries.
 """)
     name = "dvr_pn"
     orders, default_order, default_tol, default_max_iter = (1, 3), 1, 1e-5, 2000
+
+    def angular(self):
+        return self.order, 1                        # P1: delta-Eddington; SP3: f = g^4; both store J_c
 
     def solve(self, gm, lights, phase):
         from optical_models.solvers.harmonics import solve_pn

@@ -126,38 +126,30 @@ def test_disort1_thick_zonal_converges():
 
 
 # ---------------------------------------------------------------- MCML: tau0 2, albedo 0.9, HG g 0.75
-# Until the first angular moment was stored, the render kept the multiply scattered radiance as
-# its angular mean only: for every S_N order and nz 8-32 diffuse R was +38..+46% and total T -26%.
-# Now S_N stores L_ms0 and L_ms1 = 3·g1·J_ms/4π (S_ms(ω) = a·tau·(L_ms0 + ω·L_ms1)): S4 nz 8/16
-# R -29.0/-29.3%, T -5.2/-5.1%; S8 R -23.5/-23.6%, T -5.1/-5.0% (the linear angular form
-# under-represents the backward in-scattering of a g = 0.75 lobe). P-N and zonal keep the angular
-# mean (P1 R +63%, zonal +163%, which also treats g = 0.75 as isotropic).
-# Single scattering: R -84%, T -52%. The test below bounds the current state (S4, nz 8) with a
-# margin of ~5% of the published values.
+# Until the first angular moment was stored, S_N kept the multiply scattered radiance's angular
+# mean (R +38..+46%, T -26%); with the first moment only (L_ms1 = 3·g1·J/4π), S8 R -23.5%, T -5.1%.
+# Now (solvers.delta_m): delta-M at order N/2, moments of the collided radiance to l = N/2 times
+# the unscaled g^l, and the forward-peak light scattered with the exact phase function. The grid's
+# vacuum side faces leak laterally diffusing light that the infinite slab keeps, so the width is
+# 64 thicknesses (benchmarks/grid_slab.py: S8 nz 8 R -7.5 / -2.7 / -2.2% at widths 8 / 24 / 64).
+MCML_WIDTH = 64.0
+
 
 def mcml(integrator, side):
     g = {"type": "hg", "g": slab.MCML["g"]}
     v, _ = slab.slab_flux(integrator, slab.MCML["tau0"], slab.MCML["albedo"], g, 1.0, side, spp=512, batches=4,
-                          width=THICK_WIDTH, medium=dvr(slab.MCML["tau0"], slab.MCML["albedo"], g))
+                          width=MCML_WIDTH, medium=dvr(slab.MCML["tau0"], slab.MCML["albedo"], g))
     if side == "bottom":
         v += slab.direct_transmittance(slab.MCML["tau0"], 1.0)
         return v / slab.MCML["total_transmittance"] - 1
     return v / slab.MCML["diffuse_reflectance"] - 1
 
 
-def test_mcml_ordinates_current_state():
+def test_mcml_ordinates_delta_m():
+    """S8, nz 8: measured diffuse R -2.2%, total T -0.9% (the irradiance meters' standard error is
+    ~0.5%). Tolerance R 3.5%, T 2%: single scattering (R -84%, T -52%) and the first-moment form
+    before delta-M (R -23.5%, T -5.1%) fail it."""
     need("dvr_discrete_ordinates")
-    r = mcml(grid("dvr_discrete_ordinates", 8, order=4), "top")
-    t = mcml(grid("dvr_discrete_ordinates", 8, order=4), "bottom")
-    assert abs(r) < 0.35 and abs(t) < 0.10, (r, t)   # single scattering (r -0.84, t -0.52) and the
-    # angular-mean storage (r +0.40, t -0.26) fail it
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(reason="the first-moment (linear) angular form of the stored multiply scattered radiance: "
-                          "S4 R -29%, T -5% at g = 0.75", strict=False)
-def test_mcml_ordinates_within_5_percent():
-    need("dvr_discrete_ordinates")
-    r = mcml(grid("dvr_discrete_ordinates", 8, order=4), "top")
-    t = mcml(grid("dvr_discrete_ordinates", 8, order=4), "bottom")
-    assert abs(r) < 0.05 and abs(t) < 0.05, (r, t)
+    r = mcml(grid("dvr_discrete_ordinates", 8, order=8), "top")
+    t = mcml(grid("dvr_discrete_ordinates", 8, order=8), "bottom")
+    assert abs(r) < 0.035 and abs(t) < 0.02, (r, t)

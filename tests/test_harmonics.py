@@ -218,3 +218,29 @@ def test_float32_residual_floor_is_reached_not_reported_as_failure():
         assert any("did not converge" in w for w in warns) == (not conv)
         if conv:
             assert s.residual < 10 * tol
+
+
+def test_delta_m_closed_forms():
+    """Delta-M (Wiscombe 1977) against its closed forms: order 1 is delta-Eddington (Joseph, Wiscombe
+    & Weinman 1976: f = g², g' = g/(1 + g)), order 0 the similarity relation (f = g, isotropic); at
+    every order the scaled medium keeps sigma_s·(1 - g) (Wiscombe's eq. 11) and the emission C·tau.
+    The truncated series ('legendre', chi) evaluates the Legendre sum: its untruncated HG moments
+    give HG's closed form."""
+    from optical_models.solvers import delta_m
+    g, a, tau = 0.75, 0.9, 2.0
+    f, phase = delta_m.truncation(("hg", g), 1)
+    assert f == pytest.approx(g * g)
+    assert phase[1][1] == pytest.approx(g / (1 + g))
+    assert delta_m.truncation(("hg", g), 0) == (pytest.approx(g), "isotropic")
+    assert delta_m.truncation("isotropic", 4) == (0.0, "isotropic")
+    assert delta_m.truncation("blinn", 1) == (0.0, "blinn")       # backward (g1 = -4/9): no forward peak
+    m = grid.GridMedium(np.full((2, 2, 2), tau, np.float32), a, 0.5, SP)
+    for order in (0, 1, 4):
+        f, phase = delta_m.truncation(("hg", g), order)
+        s = delta_m.scale_medium(m, f)
+        g_scaled = grid.legendre_moments(phase, 1)[1]
+        np.testing.assert_allclose(np.asarray(s.albedo * s.sigma_t) * (1 - g_scaled), a * tau * (1 - g), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(s.emission * s.sigma_t), 0.5 * tau, rtol=1e-5)
+    mu = jnp.linspace(-1, 1, 9)
+    np.testing.assert_allclose(grid.phase_eval(("legendre", 0.6 ** np.arange(40)), mu),
+                               grid.phase_eval(("hg", 0.6), mu), rtol=1e-4)

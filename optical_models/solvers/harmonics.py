@@ -275,7 +275,17 @@ def _collided(sig_a, sig_a1, sig_a2, sig_a3, Q, Q1, spacing, order, tol, max_ite
                                                  symmetric=True, has_aux=True)
     res = jnp.linalg.norm(apply(x) - b) / jnp.maximum(jnp.linalg.norm(b), 1e-30)
     phi_c = x[0] if order == 1 else x[0] - 2.0 / 3.0 * x[1]
-    return phi_c, steps, ok, res
+    return phi_c, x[0], steps, ok, res
+
+
+def collided_flux(phi_1, Q1, sig_a1, spacing):
+    """Net flux of the collided radiance, J = -∇phi_1/(3 sigma_a1) + Q1/sigma_a1 (P1's Fick law; SP3's
+    J_1), [3 (x, y, z), z, y, x, C]; central differences inside, one-sided at the boundary."""
+    out = []
+    for comp, ax, h in ((0, 2, spacing[0]), (1, 1, spacing[1]), (2, 0, spacing[2])):
+        grad = jnp.gradient(phi_1, h, axis=ax) if phi_1.shape[ax] > 1 else jnp.zeros_like(phi_1)
+        out.append(-grad / (3 * sig_a1) + (0.0 if Q1 is None else Q1[comp] / sig_a1))
+    return jnp.stack(out)
 
 
 def first_moment(direct, sig_s, g1, shape):
@@ -314,7 +324,7 @@ def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=N
     sig_an = [jnp.maximum(sig - float(g[l]) * sig_s, floor) for l in (1, 2, 3)]
     Q = sig_s * phi_u + 4 * np.pi * emission
     Q1 = first_moment(direct, sig_s, float(g[1]), medium.shape) if direct.components and g[1] != 0 else None
-    phi_c, steps, ok, res = _collided(sig_a, *sig_an, Q, Q1, medium.spacing, order, tol, max_iter)
+    phi_c, phi_1, steps, ok, res = _collided(sig_a, *sig_an, Q, Q1, medium.spacing, order, tol, max_iter)
     scatter = sig_s * (phi_u + phi_c) / (4 * np.pi)
     conv = ok & (res < 10 * tol)
     info = {"order": order, "floor": floor, "moments": g, "fluence_collided": phi_c}
@@ -331,5 +341,6 @@ def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=N
                           % (info["max_optical_depth"], THIN_DEPTH, name), RuntimeWarning, stacklevel=2)
     sol = grid.Solution(medium, emission, sig_s * direct.fluence / (4 * np.pi), scatter,
                         "pn/" + name, steps, res, conv, info=info,
-                        sky=sig_s * (phi_u - direct.fluence) / (4 * np.pi))
+                        sky=sig_s * (phi_u - direct.fluence) / (4 * np.pi), direct_components=direct.components,
+                        flux_ms=collided_flux(phi_1, Q1, sig_an[0], medium.spacing))
     return grid.finish(sol, t0, max_iter, hint="raise max_iter")

@@ -344,12 +344,13 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     scatter = (scat * total / (4 * np.pi)).reshape(shape + (nc,))
     radiance = psi.reshape((len(wts),) + shape + (nc,))
     if sky is not None:
-        radiance = radiance + sky_rad.reshape(radiance.shape)
+        sky_rad = sky_rad.reshape(radiance.shape)
+        radiance = radiance + sky_rad
     info = {"escape": escape,
             "first_collision": jnp.sum(scat * (direct.fluence.reshape(n, nc) + phi_sky), 0) * V,
             "emitted": jnp.sum(emission.reshape(n, nc), 0) * V * 4 * np.pi,
             "absorbed": jnp.sum((sig - scat) * fluence_c, 0) * V,
-            "order": order}
+            "order": order, "sky_radiance": sky_rad}
     if rho is not None:
         info["spectral_radius"] = rho
     sol = grid.Solution(medium, emission, (medium.albedo * medium.sigma_t * direct.fluence / (4 * np.pi)),

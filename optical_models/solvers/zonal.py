@@ -325,7 +325,8 @@ def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", f
     sol = grid.Solution(medium, emission, alb * sig * direct.fluence / (4 * np.pi), g - emission,
                         "zonal/%s/%s%s" % (far_field, "+".join(sorted(set(used))), "/balanced" * balance),
                         jnp.stack(iters), jnp.stack(res), jnp.stack(conv),
-                        sky=alb * sig * (phi - direct.fluence) / (4 * np.pi))
+                        sky=alb * sig * (phi - direct.fluence) / (4 * np.pi),
+                        direct_components=direct.components)
     if balance:
         sol.info = {"balance_iterations": jnp.stack([op[1] for op in ops]),
                     "balance_max_deviation": jnp.stack([op[2] for op in ops])}

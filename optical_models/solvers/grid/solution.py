@@ -26,7 +26,16 @@ def phase_eval(phase, cos):
         if not -1 < g < 1:
             raise InputError("phase: HG g = %r is not in (-1, 1)" % (g,))
         return (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * cos) ** 1.5)
-    raise InputError("phase: %r is not 'isotropic', ('hg', g) or 'blinn'" % (phase,))
+    if isinstance(phase, (tuple, list)) and len(phase) == 2 and phase[0] == "legendre":
+        chi = np.asarray(phase[1], np.float64)        # a truncated series (solvers.delta_m)
+        p, p_prev, p_cur = 0.0, jnp.ones_like(cos), cos
+        for l, c in enumerate(chi):
+            p_l = p_prev if l == 0 else p_cur
+            p = p + (2 * l + 1) * float(c) / (4 * np.pi) * p_l
+            if l >= 1:
+                p_prev, p_cur = p_cur, ((2 * l + 1) * cos * p_cur - l * p_prev) / (l + 1)
+        return p
+    raise InputError("phase: %r is not 'isotropic', ('hg', g), 'blinn' or ('legendre', moments)" % (phase,))
 
 
 def legendre_moments(phase, lmax=3, n=128):
@@ -35,6 +44,11 @@ def legendre_moments(phase, lmax=3, n=128):
         return np.eye(lmax + 1)[0]
     if isinstance(phase, (tuple, list)) and phase[0] == "hg":
         return float(phase[1]) ** np.arange(lmax + 1)
+    if isinstance(phase, (tuple, list)) and phase[0] == "legendre":
+        chi = np.zeros(lmax + 1)
+        k = min(len(phase[1]), lmax + 1)
+        chi[:k] = np.asarray(phase[1], np.float64)[:k]
+        return chi
     mu, w = np.polynomial.legendre.leggauss(n)
     p = np.asarray(phase_eval(phase, jnp.asarray(mu, jnp.float32)), np.float64)
     return np.array([2 * np.pi * np.sum(w * p * np.polynomial.legendre.Legendre.basis(l)(mu))

@@ -67,7 +67,10 @@ def _dda_loop(shape, spacing, p, d, tmax, skip_first, body, init):
     return acc, first
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 5))
 def _walk_depth(shape, spacing, sigma_flat, p, d, skip_first, tmax):
+    """(Compiled once per grid shape: an eager fori_loop re-traces and re-compiles its body on
+    every call, 1.4 s of a 16³ S8 solve's 4.5 s.)"""
     def body(acc, flat, seg):
         return acc + sigma_flat[flat] * seg[:, None]
     init = jnp.zeros((p.shape[0], sigma_flat.shape[1]), sigma_flat.dtype)
