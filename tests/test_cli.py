@@ -434,6 +434,14 @@ def test_internal_faults_exit_1_naming_the_first_cause(capsys, monkeypatch):
     code, lines = main_cli(capsys, "models")
     assert code == 1 and len(lines) == 1 and "internal error: ZeroDivisionError: division by zero" in lines[0]
 
+    def interrupted(args):   # SIGINT during a Dr.Jit callback (a fit's or dvr_multiple_mc's trace): exit 130
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as e:
+            raise RuntimeError("drjit.custom(): error while performing a custom operation (see above)") from e
+    monkeypatch.setattr(cli, "cmd_models", interrupted)
+    assert main_cli(capsys, "models") == (130, ["optical-models: interrupted"])
+
 
 def test_read_image_refuses_fifos_huge_headers_and_nonfinite_pixels(tmp_path):
     import OpenEXR

@@ -313,6 +313,9 @@ def main(argv=None):
         while (root.__cause__ or root.__context__) is not None and id(root.__cause__ or root.__context__) not in seen:
             root = root.__cause__ or root.__context__
             seen.add(id(root))
+        if isinstance(root, KeyboardInterrupt):   # SIGINT inside a Dr.Jit callback, which wrapped it
+            print("optical-models: interrupted", file=sys.stderr)
+            return 130
         text = " ".join(str(root).split())
         print("optical-models: internal error: %s: %s (rerun with --debug for a traceback)"
               % (type(root).__name__, text[:300]), file=sys.stderr)
