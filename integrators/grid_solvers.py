@@ -175,7 +175,7 @@ class GridSolverIntegrator(SingleScatter):
             self.settings["method"] = read_choice(props, n, "method", self.methods[0], self.methods)
         self.emitter_samples = int(read_number(props, n, "emitter_samples", EMITTER_SAMPLES, int, lo=1, hi=4096))
         self.export = props.get("export", "")
-        self.solution, self._state, self.radiance = None, None, None
+        self.solution, self._state, self.radiance, self._grey = None, None, None, False
 
     orders, default_order, methods = (), None, ()
 
@@ -204,6 +204,8 @@ class GridSolverIntegrator(SingleScatter):
         lights, nc = self._lights, sigma_t.shape[-1]
         grey = nc > 1 and grid.concrete(sigma_t) and grey_lights(lights) is not None and all(
             bool(jnp.all(v == v[..., :1])) for v in (sigma_t, albedo, emission))
+        if grid.concrete(sigma_t):
+            self._grey = grey
         if grey:
             sigma_t, albedo, emission, lights = sigma_t[..., :1], albedo[..., :1], emission[..., :1], grey_lights(lights)
         gm = grid.GridMedium(sigma_t, albedo, emission, spacing, origin).block_average(2)
@@ -239,8 +241,14 @@ class GridSolverIntegrator(SingleScatter):
         self._truncation = delta_m.truncation(self._phase, self.angular()[0])
         self._peaks = delta_m.peak_lights(self._lights) if self._truncation[0] else []
         self._channels = int(samples[0].shape[-1])
-        radiance = np.asarray(self._radiance(*(jnp.asarray(np.array(v)) for v in samples)), np.float32)
-        self.radiance, self._state = mi.TensorXf(radiance), state
+        self._full = np.asarray(self._radiance(*(jnp.asarray(np.array(v)) for v in samples)), np.float32)
+        nc, nsh = self._channels, (self._sh_order + 1) ** 2
+        # a grey solve's texture keeps one channel (the gather's lookups / 3); a differentiated
+        # render switches to the full one (``_attach``), whose channels get their own gradients
+        self._texture_channels = 1 if self._grey else nc
+        texture = np.concatenate([self._full[..., :nsh], self._full[..., nsh * nc::nc]], -1) if self._grey \
+            else self._full
+        self.radiance, self._state = mi.TensorXf(texture), state
         self._cache = (None, None)              # a march built on an older L_ms is stale
         if self.export:
             self._export(self.export)
@@ -253,13 +261,16 @@ class GridSolverIntegrator(SingleScatter):
         samples, _ = fine_samples(scene, self._medium(scene), self.resolution)
         if not any(dr.grad_enabled(v) for v in samples):
             return None
-        primal = np.array(self.radiance)
+        primal = self._full
         return dr.wrap(source="drjit", target="jax")(lambda *v: self._radiance(*v, primal=primal))(*samples)
 
     def _attach(self, scene):
         """Prepare a differentiated render: the march reads a grad-enabled copy of L_ms, whose
         gradient ``attached_radiance`` carries on to the medium. Returns that graph or None."""
         graph = self.attached_radiance(scene)
+        if graph is not None and self._texture_channels != self._channels:
+            self.radiance, self._texture_channels = mi.TensorXf(self._full), self._channels
+            self._cache = (None, None)
         if graph is not None and not dr.grad_enabled(self.radiance):
             dr.enable_grad(self.radiance)
             self._cache = (None, None)          # rebuild the march around the grad-enabled radiance
@@ -294,11 +305,11 @@ class GridSolverIntegrator(SingleScatter):
     def _export(self, path):
         from optical_models.io.volumes import Volume, save_volume
         m = self.solution.medium
-        save_volume(os.fspath(path), Volume(np.array(self.radiance), m.spacing, m.origin))
+        save_volume(os.fspath(path), Volume(self._full, m.spacing, m.origin))
 
     def source(self, scene):
         radiance, bbox = self.solve_scene(scene)
-        return _terms.add(super().source(scene), GridScatter(radiance, bbox, self._channels, self._sh_order,
+        return _terms.add(super().source(scene), GridScatter(radiance, bbox, self._texture_channels, self._sh_order,
                                                                    self._peaks))
 
     def marcher(self, scene):

@@ -104,8 +104,8 @@ def test_solution_cached_with_an_hg_phase():
     mi.render(scene, integrator=integ, spp=1)
     first = integ.solution
     mi.render(scene, integrator=integ, spp=1, seed=1)
-    # 3 channels x (4 moments to l = 1 for S2 + the sun's forward-peak fluence: delta-M f = g²)
-    assert integ.solution is first and integ.radiance.shape[-1] == 15
+    # grey: 1 texture channel x (4 moments to l = 1 for S2 + the sun's forward-peak fluence, delta-M f = g²)
+    assert integ.solution is first and integ.radiance.shape[-1] == 5
 
 
 # ------------------------------------------------------------------ parameters (issues 14, 16)
