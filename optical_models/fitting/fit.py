@@ -22,8 +22,9 @@ fitted coarse to fine (``dr.resample`` between levels). Steps run one by one, so
 progress bar shows the loss and Ctrl-C stops with the best result so far.
 
 This module checks the inputs and drives the levels; the objective and the solver runs are
-in ``optimise``, camera views in ``views``, the output folder in ``outputs``, and the
-command line in ``optical_models.app.fit_cli``.
+in ``optimise``, camera views in ``views``, the output folder in ``outputs``, the views split
+across Ray actors (``workers``) in ``parallel``, and the command line in
+``optical_models.app.fit_cli``.
 """
 import contextlib
 import dataclasses
