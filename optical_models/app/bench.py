@@ -317,15 +317,17 @@ def bench_metadata(size, quick):
     return run_metadata(sizes=[size, size], quick=quick, timing=TIMING, error=ERROR)
 
 
-def run_scene(name, size, quick, out_dir, log=print, max_points=None):
-    """Benchmark one scene; writes its JSON and chart, returns the result dict."""
+def run_scene(name, size, quick, out_dir, log=print, max_points=None, metadata=None):
+    """Benchmark one scene; writes its JSON and chart, returns the result dict. ``metadata``: the run's
+    (taken before any scene wrote its results: a later scene would see the tree dirty)."""
     import mitsuba as mi
     from integrators.march import default_step
     from integrators.media import scene_media
     scene = mi.load_dict(bench_scenes.scene_dict(name, size))
     h0 = default_step(scene, scene_media(scene)[0])
     p = plan(name, h0, quick)
-    result = dict(bench_metadata(size, quick), scene=name, description=bench_scenes.SCENES[name], default_step=h0)
+    result = dict(metadata or bench_metadata(size, quick), loadavg_start=list(os.getloadavg()), scene=name,
+                  description=bench_scenes.SCENES[name], default_step=h0)
     log("== %s (%dx%d): %s" % (name, size, size, bench_scenes.SCENES[name]))
     t0 = time.perf_counter()
     refs = references(scene, p, log)
@@ -345,7 +347,8 @@ def run_scene(name, size, quick, out_dir, log=print, max_points=None):
 def run(names, size, quick, out_dir, log=print, max_points=None):
     """Benchmark the scenes ``names``; writes results, charts and results/bench_summary.md."""
     out_dir = pathlib.Path(out_dir)
-    results = [run_scene(n, size, quick, out_dir, log, max_points) for n in names]
+    metadata = bench_metadata(size, quick)
+    results = [run_scene(n, size, quick, out_dir, log, max_points, metadata) for n in names]
     print_summary(results, log)
     atomic_write_text(out_dir / "results" / "bench_summary.md", summary_markdown(results).rstrip("\n"))
     log("wrote %s" % (out_dir / "results" / "bench_summary.md"))
