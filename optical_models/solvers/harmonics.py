@@ -300,7 +300,8 @@ def first_moment(direct, sig_s, g1, shape):
 
 def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=None, tol=1e-5,
              max_iter=2000, sky_directions=64):
-    """P1 (order=1) or SP3 (order=3) collided fluence; returns a grid.Solution (isotropic scatter).
+    """P1 (order=1) or SP3 (order=3) collided fluence; returns a grid.Solution (isotropic scatter;
+    ``flux_ms`` the collided net flux, ``collided_flux``).
 
     phase: 'isotropic', ('hg', g) or 'blinn' (grid.phase_eval), entering through its Legendre
     moments g1..g3 (module docstring).  sigma_t_floor: the smallest extinction used in the

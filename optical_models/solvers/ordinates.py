@@ -48,6 +48,7 @@ Solution fields: ``scatter`` = a·tau·(1/4π)(Σ_k w_k psi_k + phi_d + phi_sky)
 light), ``direct`` = a·tau·phi_d/4π of the point/directional lights, ``radiance`` [K, z, y, x, C] =
 collided radiance plus the sky's uncollided radiance on ω_k (so ``Solution.source(ω)`` holds the sky;
 the lights enter through ``direct_components``), ``directions`` [K, 3], ``weights`` [K], ``phase``;
+``info['sky_radiance']``: the sky's uncollided part of ``radiance`` (0 without a sky),
 ``info['escape']``: collided power leaving the grid per channel, ``info['first_collision']``: power
 of the first-collision source, ``info['emitted']``: power of C·tau.
 """

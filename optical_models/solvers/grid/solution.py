@@ -15,7 +15,8 @@ from .medium import GridMedium
 
 
 def phase_eval(phase, cos):
-    """Phase function p(cos θ) normalised to 1 over the sphere; θ between propagation directions."""
+    """Phase function p(cos θ) normalised to 1 over the sphere; θ between propagation directions.
+    ('legendre', chi): the series Σ_l (2l+1)/4π·chi_l·P_l(cos θ) (a delta-M truncated phase function)."""
     if phase == "isotropic":
         return jnp.full_like(cos, 1.0 / (4 * np.pi))
     if phase == "blinn":
@@ -74,8 +75,8 @@ class Solution:
     phase: object = "isotropic"
     direct_components: list = None
     sky: object = 0.0                  # a·tau·phi_sky/4π (see the module docstring)
-    flux_ms: object = None             # ordinates: Σ_k w_k Ω_k psi_k, net flux of the collided
-                                       # radiance, [3 (x, y, z), z, y, x, C]
+    flux_ms: object = None             # net flux of the collided radiance, [3 (x, y, z), z, y, x, C]
+                                       # (ordinates: Σ_k w_k Ω_k psi_k; P-N: Fick's law)
 
     @property
     def g(self):
