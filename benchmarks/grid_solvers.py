@@ -20,7 +20,8 @@ another seed; x is the mean of the two renders. error = ||x - ref|| / ||ref||, w
 the noise of the reference and of x (each from two independent halves: pixel
 footprint and Monte Carlo noise) subtracted in quadrature. ``dvr_single_scatter`` (no S_ms) gives the model-error floor.
 
-Run:  python -m benchmarks.grid_solvers [--spp-ref N] [--spp N] [--size N]
+Run:  python -m benchmarks.grid_solvers [--spp-ref N] [--spp N] [--size N] [--equal-error]
+(--equal-error: S8 at 32³ on an HG cube against dvr_multiple_mc at equal error, ``equal_error``)
 Writes benchmarks/results/grid_solvers.json and benchmarks/charts/grid_solvers.png.
 """
 import argparse
@@ -47,16 +48,19 @@ TIMING = ("solve_s: integrator.solution.solve_time; cold_s: first mi.render + dr
           "scene (solution cached, compile excluded)")
 
 
-def cube_scene(size):
+def cube_scene(size, sigma_t=2.0, phase=None):
     import mitsuba as mi
     T = mi.ScalarTransform4f
+    interior = {"type": "dvr", "sigma_t": sigma_t, "albedo": ALBEDO}
+    if phase:
+        interior["phase"] = phase
     return mi.load_dict({
         "type": "scene",
         "sensor": {"type": "perspective", "fov": 40,
                    "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
                    "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"}}},
         "box": {"type": "cube", "bsdf": {"type": "null"},
-                "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": ALBEDO}},
+                "interior": interior},
         "sun": SUN})
 
 
@@ -140,6 +144,45 @@ def run_scene(name, scene, spp_ref, spp, log):
     return out
 
 
+EQUAL_ERROR = {"scene": "HG cube: dvr sigma_t 1.5 over [-1, 1]^3 (optical depth 3 across), albedo 0.9, HG g 0.5",
+               "grid": ("dvr_discrete_ordinates", {"order": 8, "resolution": R32}), "mc_spp": (4, 16, 64)}
+
+
+def equal_error(size, spp_ref, spp, log):
+    """S8 at 32³ against dvr_multiple_mc at equal relative L2 error, both measured in this run: the grid's
+    error e_g (reference noise removed) at ``spp``, its time solve_s + a warm render's; MC's warm time and
+    error at each of mc_spp, and MC's time for e_g from its largest-spp point, t·(e_mc/e_g)² (MC noise
+    ~ 1/sqrt(spp); its bias is 0). cold_s: the grid's first render, compilation included."""
+    import mitsuba as mi
+    scene = cube_scene(size, 1.5, {"type": "hg", "g": 0.5})
+    ref, refinfo = reference(scene, spp_ref, log)
+    noise = refinfo["noise_rel_l2"]
+    model, params = EQUAL_ERROR["grid"]
+    integ = mi.load_dict(dict(type=model, **params))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        x, cold = _render(scene, integ, spp, 1)
+        _, warm = _render(scene, integ, spp, 2)
+    e_grid = _err(x, ref, noise, 0.0)[0]
+    t_grid = float(integ.solution.solve_time) + warm
+    mc = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1})
+    _render(scene, mc, 1, 0)                                            # compile
+    points = []
+    for n in EQUAL_ERROR["mc_spp"]:
+        y, t = _render(scene, mc, n, 3)
+        points.append({"spp": n, "warm_s": t, "rel_l2": _err(y, ref, noise, 0.0)[0]})
+        log("  dvr_multiple_mc %4d spp: %.2f s, error %.4f" % (n, t, points[-1]["rel_l2"]))
+    last = points[-1]
+    t_mc = last["warm_s"] * (last["rel_l2"] / max(e_grid, 1e-9)) ** 2
+    out = {"description": EQUAL_ERROR["scene"], "reference": refinfo, "grid": {
+        "model": model, "params": params, "spp": spp, "rel_l2": e_grid, "solve_s": float(integ.solution.solve_time),
+        "warm_render_s": warm, "cold_s": cold, "time_s": t_grid, "iterations": int(np.max(integ.solution.iterations))},
+        "mc": points, "mc_time_at_grid_error_s": t_mc, "ratio": t_grid / t_mc}
+    log("  %s %s: error %.4f, solve %.1f s + render %.2f s (cold %.1f s); MC for that error %.2f s; ratio %.1f"
+        % (model, params, e_grid, out["grid"]["solve_s"], warm, cold, t_mc, out["ratio"]))
+    return out
+
+
 def chart(result):
     fig, panels = panel_row(result["scenes"], 6, 4.8)
     for ax, name, r in panels:
@@ -189,9 +232,16 @@ def main(argv=None):
     ap.add_argument("--spp-ref", type=int, default=16384)
     ap.add_argument("--spp", type=int, default=64, help="spp of each of the two grid-solver and single-scatter renders")
     ap.add_argument("--scenes", default="cube,smoke")
+    ap.add_argument("--equal-error", action="store_true", help="only the S8-32³ vs MC equal-error run (EQUAL_ERROR), "
+                    "written to results/grid_solvers_equal_error.json")
     a = ap.parse_args(argv)
     import optical_models as om
     om.use()
+    if a.equal_error:
+        meta = bench.bench_metadata(a.size, False)
+        meta.update(equal_error(a.size, a.spp_ref, a.spp, print), spp_ref=a.spp_ref)
+        write_results("grid_solvers_equal_error", meta)
+        return
     builders = {"cube": cube_scene, "smoke": smoke_scene}
     meta = bench.bench_metadata(a.size, False)
     meta.update(timing=TIMING, size=a.size, spp=a.spp, smoke_tau=SMOKE_TAU, albedo=ALBEDO,
