@@ -145,7 +145,7 @@ def run_scene(name, scene, spp_ref, spp, log):
 
 
 EQUAL_ERROR = {"scene": "HG cube: dvr sigma_t 1.5 over [-1, 1]^3 (optical depth 3 across), albedo 0.9, HG g 0.5",
-               "grid": ("dvr_discrete_ordinates", {"order": 8, "resolution": R32}), "mc_spp": (4, 16, 64)}
+               "grid": ("dvr_discrete_ordinates", {"order": 8, "resolution": R32}), "mc_spp": (16, 256, 1024)}
 
 
 def equal_error(size, spp_ref, spp, log):
