@@ -144,17 +144,19 @@ def run_scene(name, scene, spp_ref, spp, log):
     return out
 
 
-EQUAL_ERROR = {"scene": "HG cube: dvr sigma_t 1.5 over [-1, 1]^3 (optical depth 3 across), albedo 0.9, HG g 0.5",
+EQUAL_ERROR = {"scenes": {"cube": "HG cube: dvr sigma_t 1.5 over [-1, 1]^3 (optical depth 3 across), albedo 0.9, HG g 0.5",
+                          "smoke": "the smoke scene above (isotropic, albedo 0.9), S8 on it resampled to 32³"},
                "grid": ("dvr_discrete_ordinates", {"order": 8, "resolution": R32}), "mc_spp": (16, 256, 1024)}
 
 
-def equal_error(size, spp_ref, spp, log):
+def equal_error(name, size, spp_ref, spp, log):
     """S8 at 32³ against dvr_multiple_mc at equal relative L2 error, both measured in this run: the grid's
     error e_g (reference noise removed) at ``spp``, its time solve_s + a warm render's; MC's warm time and
     error at each of mc_spp, and MC's time for e_g from its largest-spp point, t·(e_mc/e_g)² (MC noise
     ~ 1/sqrt(spp); its bias is 0). cold_s: the grid's first render, compilation included."""
     import mitsuba as mi
-    scene = cube_scene(size, 1.5, {"type": "hg", "g": 0.5})
+    scene = cube_scene(size, 1.5, {"type": "hg", "g": 0.5}) if name == "cube" else smoke_scene(size)
+    log("scene %s" % name)
     ref, refinfo = reference(scene, spp_ref, log)
     noise = refinfo["noise_rel_l2"]
     model, params = EQUAL_ERROR["grid"]
@@ -174,7 +176,7 @@ def equal_error(size, spp_ref, spp, log):
         log("  dvr_multiple_mc %4d spp: %.2f s, error %.4f" % (n, t, points[-1]["rel_l2"]))
     last = points[-1]
     t_mc = last["warm_s"] * (last["rel_l2"] / max(e_grid, 1e-9)) ** 2
-    out = {"description": EQUAL_ERROR["scene"], "reference": refinfo, "grid": {
+    out = {"description": EQUAL_ERROR["scenes"][name], "reference": refinfo, "grid": {
         "model": model, "params": params, "spp": spp, "rel_l2": e_grid, "solve_s": float(integ.solution.solve_time),
         "warm_render_s": warm, "cold_s": cold, "time_s": t_grid, "iterations": int(np.max(integ.solution.iterations))},
         "mc": points, "mc_time_at_grid_error_s": t_mc, "ratio": t_grid / t_mc}
@@ -239,7 +241,8 @@ def main(argv=None):
     om.use()
     if a.equal_error:
         meta = bench.bench_metadata(a.size, False)
-        meta.update(equal_error(a.size, a.spp_ref, a.spp, print), spp_ref=a.spp_ref)
+        meta.update(spp_ref=a.spp_ref, scenes={n: equal_error(n, a.size, a.spp_ref, a.spp, print)
+                                                for n in a.scenes.split(",")})
         write_results("grid_solvers_equal_error", meta)
         return
     builders = {"cube": cube_scene, "smoke": smoke_scene}
