@@ -25,6 +25,8 @@ Run:  python -m benchmarks.grid_solvers [--spp-ref N] [--spp N] [--size N] [--eq
 Writes benchmarks/results/grid_solvers.json and benchmarks/charts/grid_solvers.png.
 """
 import argparse
+import json
+import pathlib
 import time
 import warnings
 
@@ -241,8 +243,12 @@ def main(argv=None):
     om.use()
     if a.equal_error:
         meta = bench.bench_metadata(a.size, False)
-        meta.update(spp_ref=a.spp_ref, scenes={n: equal_error(n, a.size, a.spp_ref, a.spp, print)
-                                                for n in a.scenes.split(",")})
+        meta.update(scenes={n: dict(equal_error(n, a.size, a.spp_ref, a.spp, print), spp_ref=a.spp_ref)
+                            for n in a.scenes.split(",")})
+        path = pathlib.Path(__file__).parent / "results" / "grid_solvers_equal_error.json"
+        old = json.loads(path.read_text()) if path.exists() else {}
+        for n, r in old.get("scenes", {}).items():          # scenes not rerun keep their own commit
+            meta["scenes"].setdefault(n, dict(r, measured_at=r.get("measured_at", old.get("git_commit"))))
         write_results("grid_solvers_equal_error", meta)
         return
     builders = {"cube": cube_scene, "smoke": smoke_scene}
