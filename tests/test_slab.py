@@ -55,7 +55,7 @@ def test_disort1_thin(mu, spp):
 
 # spp x 256 pixels (size 16): se 0.40%, 0.72%, 0.92% at 128 spp, so 256, 768 and 1280 spp give 0.28%,
 # 0.29% and 0.29% (~4 s and ~8 s); mu = 1 at 1280 spp measured se 0.26% (3 se 0.79% < 1%; -0.04%,
-# z -0.14; 137 s at load 17 on the 2 shared cores)
+# z -0.14; 9.8 s at load 4.6, 137 s at load 17 on the 2 shared cores)
 @pytest.mark.parametrize("mu,spp", [(0.1, 256), (0.5, 768), (1.0, 1280)])
 def test_disort1_thick(mu, spp):
     """tau0 = 32, omega = 1, mu0 = 0.1. Catches the float32 spawn-offset skip of the top layer
