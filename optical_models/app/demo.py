@@ -19,7 +19,6 @@ import numpy as np
 
 from optical_models.io import imageio
 from optical_models.app import render
-from optical_models.io.imageio import save_figure
 from optical_models.errors import InputError
 
 
@@ -40,21 +39,27 @@ def _computed(model, integrator):
     return line
 
 
-def _contact_sheet(path, images):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    cols = min(4, len(images))
-    rows = (len(images) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.5 * rows), squeeze=False)
-    for ax in axes.flat:
-        ax.axis("off")
-    for ax, (label, image) in zip(axes.flat, images):
-        ax.imshow(imageio.linear_to_srgb(image))
-        ax.set_title(label, fontsize=9)
-    fig.suptitle("optical-models: the embedded default volume through Max's ladder")
-    fig.tight_layout()
-    save_figure(fig, path)
+def _contact_sheet(path, images, cols=4, tile=256, pad=8):
+    """All the renders in rows of ``cols``, each enlarged (nearest pixel, by a whole factor) to at
+    least ``tile`` pixels wide under its label, below a title; drawn with Pillow's built-in font
+    (no font scan, so no font-cache warning at a fresh HOME)."""
+    from PIL import Image, ImageDraw, ImageFont
+    label_font, title_font = ImageFont.load_default(size=13), ImageFont.load_default(size=16)
+    h, w = images[0][1].shape[:2]
+    scale = max(1, -(-tile // w))
+    cell_w, cell_h, label_h, title_h = w * scale, h * scale, 20, 28
+    cols = min(cols, len(images))
+    rows = -(-len(images) // cols)
+    sheet = Image.new("RGB", (pad + cols * (cell_w + pad), title_h + rows * (label_h + cell_h + pad)), "white")
+    draw = ImageDraw.Draw(sheet)
+    draw.text((pad, 6), "optical-models: the embedded default volume through Max's ladder", fill="black",
+              font=title_font)
+    for i, (label, image) in enumerate(images):
+        x, y = pad + (i % cols) * (cell_w + pad), title_h + (i // cols) * (label_h + cell_h + pad)
+        rgb8 = np.round(imageio.linear_to_srgb(image) * 255).astype(np.uint8)
+        sheet.paste(Image.fromarray(rgb8, "RGB").resize((cell_w, cell_h), Image.NEAREST), (x, y + label_h))
+        draw.text((x, y + 3), label, fill="black", font=label_font)
+    imageio.write_srgb8(path, np.asarray(sheet))
 
 
 def run_demo(out, spp=16, size=256):
@@ -76,7 +81,6 @@ def run_demo(out, spp=16, size=256):
         scene = mi.load_dict(scene_for_volume(vol, transfer_function=tf, model=model, width=size, height=size,
                                               spp=spp, integrator_params=SETTINGS.get(model)))
         image, seconds = render.render(scene)
-        image = np.nan_to_num(image)
         imageio.write_image(out / (model + ".png"), image)
         images.append(("%s (%.1f s)" % (model, seconds), image))
         print("%-24s %7.2f s  %s  -> %s" % (model, seconds, _computed(model, scene.integrator()), out / (model + ".png")))

@@ -1,4 +1,4 @@
-"""Image files: linear EXR (OpenEXR) and sRGB PNG, written atomically and verified.
+"""Image files: linear EXR (OpenEXR) and sRGB PNG (Pillow), written atomically and verified.
 
 ``write_image`` writes through ``files.atomic_write``: a temporary file beside
 the target, re-read before it is renamed (an EXR must give back the same
@@ -6,8 +6,11 @@ pixels, a PNG its signature and width x height), so a failure (a full disk
 included) leaves no file. An image with NaN or Inf values is refused (one
 line: how many, and the first pixel), never written silently. ``read_image``
 returns linear float32 [height, width, 3] (PNG is decoded from sRGB) from a
-regular file of at most ``MAX_IMAGE_PIXELS`` (an EXR's header is checked before
-its pixels are read), and refuses NaN or Inf pixels the same way.
+regular file of at most ``MAX_IMAGE_PIXELS`` (the header is checked before the
+pixels are read), and refuses NaN or Inf pixels the same way. ``write_srgb8``
+writes an image that is already 8-bit sRGB (the demo's labelled contact sheet).
+PNG goes through Pillow, never matplotlib: matplotlib's first use at a fresh
+HOME builds its font cache and logs a warning about it (issue 12).
 """
 import struct
 
@@ -62,9 +65,12 @@ def _write(path, image):
         header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
         OpenEXR.File(header, {"RGB": _rgb(image)}).write(str(path))
     else:
-        import matplotlib.image
-        rgb8 = np.round(linear_to_srgb(_rgb(image)) * 255).astype(np.uint8)
-        matplotlib.image.imsave(str(path), rgb8, format="png")
+        _save_png(path, np.round(linear_to_srgb(_rgb(image)) * 255).astype(np.uint8))
+
+
+def _save_png(path, rgb8):
+    from PIL import Image
+    Image.fromarray(np.ascontiguousarray(rgb8, np.uint8), "RGB").save(str(path), format="PNG")
 
 
 def _verify(tmp, rgb):
@@ -75,6 +81,10 @@ def _verify(tmp, rgb):
         if back.shape != rgb.shape or not np.array_equal(back, rgb):
             raise ValueError("EXR reads back %s, not the %s image written" % (back.shape, rgb.shape))
         return
+    _verify_png(tmp, w, h)
+
+
+def _verify_png(tmp, w, h):
     with open(tmp, "rb") as f:
         head = f.read(24)
     if head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
@@ -83,7 +93,7 @@ def _verify(tmp, rgb):
     if (width, height) != (w, h):
         raise ValueError("PNG header says %dx%d, not %dx%d" % (width, height, w, h))
     back = read_image(tmp)
-    if back.shape != rgb.shape:
+    if back.shape != (h, w, 3):
         raise ValueError("PNG decodes to %s" % (back.shape,))
 
 
@@ -93,6 +103,16 @@ def write_image(path, image):
     rgb = _rgb(image)
     check_finite(path, rgb, "not written (a scene value that is NaN or overflows float32?)")
     return atomic_write(path, lambda tmp: _write(tmp, rgb), lambda tmp: _verify(tmp, rgb))
+
+
+def write_srgb8(path, rgb8):
+    """Write an 8-bit sRGB [height, width, 3] array as PNG, atomically, verified (no conversion)."""
+    rgb8 = np.asarray(rgb8)
+    if rgb8.dtype != np.uint8 or rgb8.ndim != 3 or rgb8.shape[-1] != 3:
+        raise ValueError("write_srgb8 takes uint8 [h, w, 3], not %s %s" % (rgb8.dtype, rgb8.shape))
+    h, w = rgb8.shape[:2]
+    return atomic_write(files.check_output_path(path, (".png",), "output"),
+                        lambda tmp: _save_png(tmp, rgb8), lambda tmp: _verify_png(tmp, w, h))
 
 
 def save_figure(fig, path, dpi=100):
@@ -129,9 +149,7 @@ def read_image(path, max_pixels=MAX_IMAGE_PIXELS):
                     image = np.stack([channels[c].pixels for c in "RGB"], axis=-1)
             image = np.asarray(image, np.float32)
         elif path.suffix.lower() == ".png":
-            import matplotlib.image
-            image = matplotlib.image.imread(str(path))[..., :3]   # floats in [0, 1]
-            image = srgb_to_linear(image).astype(np.float32)
+            image = srgb_to_linear(_read_png(path, max_pixels)).astype(np.float32)
         else:
             raise InputError("%s: image format %r is not supported (use .exr or .png)" % (path, path.suffix))
     except InputError:
@@ -141,3 +159,15 @@ def read_image(path, max_pixels=MAX_IMAGE_PIXELS):
     image = _rgb(image)
     check_finite(path, image, "not used")
     return image
+
+
+def _read_png(path, max_pixels):
+    """sRGB values in [0, 1] from a PNG (16-bit grey as 16-bit; alpha dropped, palettes expanded)."""
+    from PIL import Image
+    with Image.open(str(path)) as f:
+        w, h = f.size
+        if w * h > max_pixels:
+            raise InputError("%s: PNG header: %dx%d pixels, over the budget of %d" % (path, w, h, max_pixels))
+        if f.mode.startswith("I;16"):
+            return np.asarray(f, np.float64) / 65535.0
+        return np.asarray(f.convert("RGB"), np.float64) / 255.0
