@@ -60,8 +60,8 @@ from optical_models.errors import InputError
 from . import media as _media
 from . import terms as _terms
 from .grid_scene import EMITTER_SAMPLES, MAX_CELLS, fine_samples, parse_resolution, phase_spec, refuse_opaque_inside, scene_lights
-from .ladder import SINGLE_SCATTER_ROWS, SingleScatter, plugin_doc, read_choice, read_number
-from .params import register_integrator
+from .ladder import SINGLE_SCATTER_ROWS, SingleScatter, plugin_doc
+from .params import read_choice, read_number, register_integrator
 
 
 

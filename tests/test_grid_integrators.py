@@ -203,3 +203,29 @@ def test_every_solver_parameter_in_the_table_is_read():
         assert set(names) <= set(given), (cls.name, names)
         assert ("order" in names) == (orders[cls.name] is not None), (cls.name, names)
         assert ("method" in names) == (methods[cls.name] is not None), (cls.name, names)
+
+
+@pytest.mark.parametrize("name,params", SOLVERS + [("dvr_single_scatter", None)])
+def test_rgb_albedo_channels_equal_grey_renders(name, params):
+    """A constant RGB albedo (three numbers) renders each channel as the grey medium with that
+    channel's albedo (same seed, same march). Measured (4³ solve, 8x8, 2 spp): max relative
+    difference 0 (zonal, single scattering), 2.7e-6 (S4), 1.6e-6 (P1): solver convergence only.
+    Before the fix eval_optical widened the stored constant to the solve's query points and the
+    march failed with "operands have incompatible sizes"."""
+    albedo = [0.9, 0.6, 0.3]
+    spec = dict({"type": name}, **(dict(resolution=4, **params) if params is not None else {}))
+    rgb = np.array(mi.render(cube(albedo=albedo, size=8), integrator=mi.load_dict(spec), spp=2, seed=1))
+    for c, a in enumerate(albedo):
+        grey = np.array(mi.render(cube(albedo=a, size=8), integrator=mi.load_dict(spec), spp=2, seed=1))
+        assert grey[..., c].max() > 0
+        assert rel_err(rgb[..., c], grey[..., c]) < 1e-4, (name, c)
+
+
+def test_rgb_albedo_multiple_mc_renders_twice():
+    """dvr_multiple_mc with the same RGB albedo: two renders at different spp (query widths) both
+    succeed, channels ordered as their albedos (0.9 > 0.6 > 0.3). Fixed seed (deterministic); measured
+    means at 1 spp 0.092 / 0.042 / 0.017, a factor 2 between channels."""
+    scene, integ = cube(albedo=[0.9, 0.6, 0.3], size=8), mi.load_dict({"type": "dvr_multiple_mc"})
+    for spp in (1, 4):
+        mean = np.array(mi.render(scene, integrator=integ, spp=spp, seed=2)).mean(axis=(0, 1))
+        assert np.all(np.isfinite(mean)) and mean[0] > mean[1] > mean[2] > 0, mean

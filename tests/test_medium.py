@@ -93,6 +93,19 @@ def test_eval_optical_matches_numpy_trilinear():
         assert np.all(g[~inside] == 0)
 
 
+
+def test_constant_rgb_values_survive_queries_of_any_width():
+    """Constant, distinct-per-channel values (a constant-only medium's mask is a literal): a query
+    at 512 points must not widen the stored constant, so a later query at 7 points still works and
+    both return the given values (the grid solvers' batched samples followed by the march)."""
+    m = mi.load_dict({"type": "dvr", "sigma_t": [1.0, 2.0, 3.0], "albedo": [0.9, 0.6, 0.3],
+                      "emission": [0.1, 0.2, 0.4]})
+    for n in (512, 7):
+        p = mi.Point3f(*(mi.Float(np.linspace(-0.5, 0.5, n, dtype=np.float32)) for _ in range(3)))
+        for v, ref in zip(m.eval_optical(p), ([1, 2, 3], [0.9, 0.6, 0.3], [0.1, 0.2, 0.4])):
+            np.testing.assert_allclose(cols(v), np.tile(np.float32(ref), (n, 1)), rtol=1e-7)
+
+
 def test_field_with_linear_tf_equals_explicit_grids():
     """Linear TF: post-classification (interpolate f, then classify) equals pre-classified grids."""
     f = RNG.random((6, 5, 4))

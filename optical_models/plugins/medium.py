@@ -294,8 +294,9 @@ class DVRMedium(mi.Medium):
                 if key in self._grids:
                     c0, nc = self._slots[key]
                     q = to_spectrum(mi.Color3f(v[c0], v[c0 + 1], v[c0 + 2])) if nc == 3 else mi.Spectrum(v[c0])
-                else:
-                    q = to_spectrum(self._consts[key])
+                else:   # a copy: dr.select under a literal mask (a constant-only medium's `inside`)
+                    # resizes a sole-owner literal in place, which widened the stored constant
+                    q = to_spectrum(mi.Color3f(self._consts[key]))
                 out.append(q)
             sigma_t, albedo, emission = out
             sigma_t = self._scale * sigma_t
