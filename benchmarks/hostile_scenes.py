@@ -277,7 +277,7 @@ def control_cases():
                  SIGINT_SCENE + ["--model", "dvr_multiple_mc"], expect="sigint",
                  sigint_after=8.0, serial=True),
         cli_case("sigint_fit", "sigint", "SIGINT during fit --render-targets 64",
-                 ["fit", "--volume", "v.npy", "--render-targets", "64", "--size", "64", "--spp", "64", "-q", "-o",
+                 ["fit", "--volume", "v.npy", "--render-targets", "64", "--size", "64", "--spp", "1024", "-q", "-o",
                   "out"], expect="sigint", sigint_after=6.0, serial=True),
     ]
 
