@@ -103,7 +103,8 @@ def test_spectral_extinction_no_fireflies():
     """Mitsuba #1846's case: sigma_t = (2, 6, 9), albedo 0.995. The RGB render equals the three
     grey renders per channel; no firefly: its brightest pixel stays below twice the grey
     renders' brightest, and its per-pixel spread below volpath's on the same RGB scene
-    (measured: spread 0.22x/0.93x/0.48x volpath's, max 0.78 vs volpath's 96)."""
+    (benchmarks/results/claims.json at 9a40c42, this scene at 16 spp x 4 batches: spread
+    0.37x/0.94x/0.69x volpath's, brightest pixel 0.87 vs volpath's 21)."""
     const = lambda rgb: np.broadcast_to(np.float32(rgb), (2, 2, 2, len(rgb))).copy()
     integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1})
     rgb_scene = mc_scene(hetero_medium(const([2.0, 6.0, 9.0]), 0.995, 0.0), sun=0.0)
