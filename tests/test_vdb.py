@@ -5,10 +5,12 @@ dense copy and transform; these files stay under its 64-leaves-per-node limit) a
 own (`replace_grid_from_sparse`, every compression) that the reader must decode; a file written by
 OpenVDB 10 itself (tests/data/openvdb, tiles, half floats, blosc) whose contents are known in closed form,
 and its NanoVDB conversions by nanovdb_convert 32.4 (zip, blosc; one segment per grid);
-the data README's dense copy of ``shared/data/smoke.vdb``, made by another program, must match exactly.
+the vendored ``smoke.vdb`` must match the data catalogue's dense copy, made by another program, exactly
+(its sha256, and the shipped 2x downsample of it).
 Multi-grid files, other maps and broken files are made from written ones by editing their bytes.
 All checks are deterministic.
 """
+import hashlib
 import io
 import os
 import pathlib
@@ -290,13 +292,25 @@ def test_fit_writes_its_fitted_grid_as_vdb(tmp_path):
     assert "fitted_sigma_t.vdb" in (tmp_path / "fit.json").read_text()
 
 
-def test_smoke_vdb_equals_its_dense_copy(shared_data_dir):
+# sha256 of the data catalogue's dense copy smoke_density_111x222x112_float16.raw (made from smoke.vdb by
+# another program; 5.5 MB, not vendored): `sha256sum smoke_density_111x222x112_float16.raw`
+SMOKE_DENSE_SHA256 = "cd6deb61ab38f8b8c8e25ee8c4ba11b45467c7d84f83d368f6518f5caef749f6"
+
+
+def test_smoke_vdb_equals_its_dense_copy():
+    """tests/data/openvdb/smoke.vdb (vendored) read bit for bit as the catalogue's dense copy: the bytes'
+    sha256, and the shipped 2x downsample of that copy (optical_models/data/README.md) recomputed."""
+    folder = pathlib.Path(__file__).parent / "data" / "openvdb"
     t0 = time.perf_counter()
-    vol = om.load_volume(shared_data_dir / "smoke.vdb")
+    vol = om.load_volume(folder / "smoke.vdb")
     seconds = time.perf_counter() - t0
-    raw = np.fromfile(shared_data_dir / "smoke_density_111x222x112_float16.raw", "<f2").reshape(112, 222, 111)
     assert vol.sizes == (111, 222, 112) and vol.dtype == "float16"
-    np.testing.assert_array_equal(vol.data, raw.astype(np.float32))   # same values, bit for bit
+    half = vol.data.astype("<f2")
+    assert np.array_equal(half.astype(np.float32), vol.data)
+    assert hashlib.sha256(half.tobytes()).hexdigest() == SMOKE_DENSE_SHA256   # same values, bit for bit
+    shipped = np.fromfile(pathlib.Path(om.__file__).parent / "data" / "smoke_density_55x111x56_float16.raw", "<f2")
+    down = half.astype(np.float64)[:, :, :110].reshape(56, 2, 111, 2, 55, 2).mean((1, 3, 5)).astype("<f2")
+    np.testing.assert_array_equal(down.ravel(), shipped)
     np.testing.assert_allclose(vol.spacing, 0.47619, rtol=1e-5)
     # the data README: voxel (0, 0, 0) is VDB index (1, 2, 1), centred at world (-33.571, -12.143, -25.952)
     np.testing.assert_allclose(np.asarray(vol.origin) + 0.5 * np.asarray(vol.spacing), (-33.571, -12.143, -25.952),

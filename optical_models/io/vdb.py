@@ -10,7 +10,7 @@ scale, scale-translate, an affine map without rotation or shear), OpenVDB's stan
 (the ``blosc`` package, PyPI).
 
 Why not tinyvdb, the registry's VDB reader (tinyvdb 0.9, the only one on PyPI that needs no OpenVDB C++
-library; Debian's python3-openvdb serves the system Python only): on ``shared/data/smoke.vdb`` its
+library; Debian's python3-openvdb serves the system Python only): on the Houdini smoke (``tests/data/openvdb/smoke.vdb``) its
 ``to_sparse`` and ``materialize_dense`` keep 21005 of the 1049275 active voxels (at most 64 leaves per
 internal node), and its half-float decoding halves 52998 subnormal values; it also cannot write a grid
 from scratch. The format is parsed here instead (OpenVDB's io/Compression.h layout); tinyvdb remains an
