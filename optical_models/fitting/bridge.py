@@ -91,9 +91,8 @@ class ImageMap:
                 jac = jax.ShapeDtypeStruct((sum(int(np.size(x[k])) for k in self.keys),) + self.image_shape,
                                            jnp.float32)
                 img, J = jax.pure_callback(host_linearise, (image, jac), x, vmap_method="sequential")
-                flat = jnp.concatenate([jnp.zeros(np.size(x[k]), jnp.float32)
-                                        if type(v[k]).__name__ == "SymbolicZero" else v[k].ravel()
-                                        for k in self.keys])
+                v = dense_tangents(x, v)
+                flat = jnp.concatenate([v[k].ravel().astype(jnp.float32) for k in self.keys])
                 return img, jnp.tensordot(flat, J, axes=1)
 
             return render_dense
@@ -106,8 +105,7 @@ class ImageMap:
         def render_jvp(primals, tangents):
             (x,), (v,) = primals, tangents
             img, seed = primal(x)
-            v = {k: jnp.zeros_like(x[k]) if type(v[k]).__name__ == "SymbolicZero" else v[k] for k in x}
-            return img, linear_call(jvp_fn, vjp_fn, (x, seed), v)
+            return img, linear_call(jvp_fn, vjp_fn, (x, seed), dense_tangents(x, v))
 
         return render
 
@@ -242,6 +240,13 @@ class SceneRenderer(ImageMap):
     def _release(self, values):
         self._current = None
         self.set(values)
+
+
+def dense_tangents(x, v):
+    """A custom_jvp's tangents with JAX's symbolic zeros (untouched inputs) made explicit zeros."""
+    import jax.numpy as jnp
+    return {k: jnp.zeros_like(x[k]) if type(v[k]).__name__ == "SymbolicZero" else v[k] for k in x}
+
 
 def _host(tree):
     return {k: np.asarray(v, np.float32) for k, v in tree.items()}

@@ -37,7 +37,7 @@ import re
 import numpy as np
 
 from optical_models.errors import InputError
-from optical_models.fitting.bridge import ImageMap, _host
+from optical_models.fitting.bridge import ImageMap, _host, dense_tangents
 
 
 def blocks(n_views, workers):
@@ -268,7 +268,7 @@ class ViewPool(ImageMap):
         def data_jvp(primals, tangents):
             (x,), (v,) = primals, tangents
             value, seed = primal(x)
-            v = {k: jnp.zeros_like(x[k]) if type(v[k]).__name__ == "SymbolicZero" else v[k] for k in x}
+            v = dense_tangents(x, v)
 
             def along(residual, v):
                 g = gradient(*residual)
