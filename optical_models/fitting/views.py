@@ -1,4 +1,4 @@
-"""Camera views around a volume for fitting: an orbit of training views, a held-out one, their renders.
+"""Camera views around a volume for fitting: an orbit (or a sphere) of training views, a held-out one, their renders.
 
 ``orbit_origin`` frames a bounding sphere at the scene's field of view (``DEFAULT_FOV``); the
 generated scenes of ``optical_models.app.scene`` place their camera with it too. ``load_views``
@@ -28,6 +28,21 @@ def orbit_views(n, elevation_deg=25.0, azimuth0_deg=0.0):
     az = np.radians(azimuth0_deg + 360.0 * np.arange(n) / n)
     el = np.radians(elevation_deg)
     return np.stack([np.cos(el) * np.sin(az), np.full(n, np.sin(el)), np.cos(el) * np.cos(az)], axis=1)
+
+
+def sphere_views(n, hemisphere=False):
+    """``n`` view directions on a Fibonacci lattice: near-uniform over the sphere (or its y >= 0 half).
+
+    ``orbit_views`` puts every view on one circle, so the directions within its elevation of
+    the poles are never seen (a missing cone in tomography, however large ``n``). Without
+    lighting (emission-absorption) the views d and -d see the same line integrals: the
+    ``hemisphere`` lattice spends all ``n`` views on distinct lines.
+    """
+    i = np.arange(n) + 0.5
+    y = 1 - i / n if hemisphere else 1 - 2 * i / n
+    az = np.pi * (3 - np.sqrt(5)) * i                     # the golden angle
+    r = np.sqrt(np.maximum(1 - y ** 2, 0))
+    return np.stack([r * np.sin(az), y, r * np.cos(az)], axis=1)
 
 
 def held_out_view(n):
