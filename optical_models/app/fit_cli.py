@@ -31,8 +31,11 @@ def add_fit_parser(subparsers):
                    help="what to fit: sigma_t albedo emission g tf.tau tf.albedo tf.emission, or traversal keys")
     f.add_argument("--init", action="append", default=[], metavar="NAME=VALUE",
                    help="constant start value of a fitted parameter")
-    f.add_argument("--optimiser", choices=OPTIMISERS, help="default: adam for Monte Carlo models, "
-                                                           "lm for few unknowns, else lbfgs")
+    f.add_argument("--optimiser", choices=OPTIMISERS,
+                   help="default: tf (the staged transfer-function fit: a scale search, coarse to fine control "
+                        "points, the emission solved linearly; no good start needed) for --fit tf.tau "
+                        "tf.emission under dvr_emission_absorption, adam for Monte Carlo models, lm for few "
+                        "unknowns, else lbfgs")
     f.add_argument("--lm-solver", choices=LM_SOLVERS, help="Levenberg-Marquardt's linear solve: qr (dense "
                                                            "Jacobian) or cg (matrix-free); default qr up to "
                                                            "%d unknowns" % LM_DENSE_MAX)

@@ -18,7 +18,9 @@ seed per step) for Monte Carlo ones, ``lm`` (Levenberg-Marquardt) when few
 parameters are fitted: in float64 on Marquardt-scaled unknowns, with the dense
 Jacobian (one forward-mode render per unknown) and a QR solve up to
 LM_DENSE_MAX unknowns, matrix-free normal-equations CG above. Grids may be
-fitted coarse to fine (``dr.resample`` between levels). Steps run one by one, so a
+fitted coarse to fine (``dr.resample`` between levels). A transfer function's tau and emission
+under emission-absorption default to ``tf``, the staged fit of ``tf_fit`` (a scale search, coarse to
+fine control points, the emission solved linearly), which needs no good start. Steps run one by one, so a
 progress bar shows the loss and Ctrl-C stops with the best result so far.
 
 This module checks the inputs and drives the levels; the objective and the solver runs are
@@ -34,10 +36,11 @@ import time
 import numpy as np
 
 from optical_models.errors import InputError
+from optical_models.fitting import tf_fit
 from optical_models.fitting.optimise import Run, catch_sigint, make_solver
 from optical_models.io.metrics import psnr, rmse
 
-OPTIMISERS = ("lbfgs", "adam", "lm")
+OPTIMISERS = ("lbfgs", "adam", "lm", "tf")
 PARAMETERISATIONS = ("log", "softplus")
 LOSSES = ("l2", "l1")
 LM_MAX_PARAMS = 256          # default to Levenberg-Marquardt up to this many unknowns
@@ -173,8 +176,9 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
               (sigma_t, albedo, emission, g, tf.tau, tf.albedo, tf.emission).
               A scalar initial value fills the parameter's current shape.
     model:    integrator name or object (default: the scene's integrator).
-    optimiser: 'lbfgs' | 'adam' | 'lm'; None picks adam for Monte Carlo
-              renders, lm for <= LM_MAX_PARAMS unknowns, else lbfgs.
+    optimiser: 'lbfgs' | 'adam' | 'lm' | 'tf'; None picks tf for a transfer function's
+              tau and emission under dvr_emission_absorption (l2 loss, no TV, no workers),
+              adam for Monte Carlo renders, lm for <= LM_MAX_PARAMS unknowns, else lbfgs.
     coarse_to_fine: grid resolutions (largest axis) fitted before the full one.
     max_steps: solver steps per level; time_budget_s caps the whole fit.
     held_out: (sensor, target image) scored after the fit (PSNR, RMSE).
@@ -225,6 +229,12 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
     renderer.set(init)
     stochastic = is_monte_carlo(integrator)
     n_unknowns = sum(v.size for v in init.values())
+    staged = tf_fit.applies(integrator, keys, renderer.image_shape[-1]) and loss == "l2" and not tv_weight
+    if optimiser is None and staged and workers is None and not coarse_to_fine:
+        optimiser = "tf"
+    elif optimiser == "tf" and not (staged and workers is None):
+        raise InputError("optimiser 'tf': fits one transfer function's tf.tau and tf.emission together under "
+                         "%s (RGB, l2 loss, no TV, no workers)" % " or ".join(tf_fit.MODELS))
     if optimiser is None:
         optimiser = "adam" if stochastic else ("lm" if n_unknowns <= LM_MAX_PARAMS else "lbfgs")
     if cg_steps is None:
@@ -243,21 +253,14 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
     with views as renderer:   # the same Run on either: SceneRenderer here, or the pool's actors
         renderer.fresh_seeds = stochastic and optimiser == "adam"
         renderer._next_seed = int(seed)
-        run = Run(renderer, target, keys, loss, parameterisation, tv_weight, time_budget_s, progress)
-        run.dense = optimiser == "lm" and lm_solver == "qr"
-        levels = _levels(init, coarse_to_fine)
-        run.render_shape = dict(levels[-1]) if render_full_grid else None
-        values = {k: init[k] for k in keys}
         setup_s = time.perf_counter() - t_setup
-        with catch_sigint(run):
-            for li, shapes in enumerate(levels):
-                values = {k: resample(values[k], shapes[k]) for k in keys}
-                solver = make_solver(optimiser, learning_rate, cg_steps, lm_solver)
-                values = run.level(li, len(levels), values, solver, optimiser, max_steps, stochastic)
-                if run.stop:
-                    break
-        # at the final shapes (an interrupted coarse level is resampled up)
-        values = {k: resample(values[k], levels[-1][k]) for k in keys}
+        if optimiser == "tf":
+            run, values, levels = _staged_tf(renderer, target, keys, init, scene, max_steps, time_budget_s,
+                                             progress, seed)
+        else:
+            run, values, levels = _levelled(renderer, target, keys, init, loss, parameterisation, tv_weight,
+                                            time_budget_s, progress, optimiser, lm_solver, coarse_to_fine,
+                                            render_full_grid, learning_rate, cg_steps, max_steps, stochastic)
         renderer.fresh_seeds = False
         images = _render_eval(renderer, values, eval_spp, seed)
         renders = renderer.renders
@@ -288,6 +291,40 @@ def _check_portable(scene, sensors, model):
                              "(a loaded mi.Sensor cannot be sent to another process)" % i)
     if model is not None and not isinstance(model, str):
         raise InputError("workers: model must be an integrator name (an integrator object cannot be sent)")
+
+
+def _levelled(renderer, target, keys, init, loss, parameterisation, tv_weight, budget, progress, optimiser,
+              lm_solver, coarse_to_fine, render_full_grid, learning_rate, cg_steps, max_steps, stochastic):
+    """(run, values, levels): the grids' coarse-to-fine levels, one optimistix solver run each."""
+    run = Run(renderer, target, keys, loss, parameterisation, tv_weight, budget, progress)
+    run.dense = optimiser == "lm" and lm_solver == "qr"
+    levels = _levels(init, coarse_to_fine)
+    run.render_shape = dict(levels[-1]) if render_full_grid else None
+    values = {k: init[k] for k in keys}
+    with catch_sigint(run):
+        for li, shapes in enumerate(levels):
+            values = {k: resample(values[k], shapes[k]) for k in keys}
+            solver = make_solver(optimiser, learning_rate, cg_steps, lm_solver)
+            values = run.level(li, len(levels), values, solver, optimiser, max_steps, stochastic)
+            if run.stop:
+                break
+    # at the final shapes (an interrupted coarse level is resampled up)
+    return run, {k: resample(values[k], levels[-1][k]) for k in keys}, levels
+
+
+def _staged_tf(renderer, target, keys, init, scene, max_steps, budget, progress, seed):
+    """(run, values, levels): the staged transfer-function fit of ``tf_fit`` (its control-point levels)."""
+    run = tf_fit.TFRun(renderer, target, keys, tf_fit.control_positions(scene, keys[0]), _diagonal(scene),
+                       budget, progress, seed)
+    with catch_sigint(run):
+        values = run.fit(init, max_steps)
+    return run, values, [{k: (n, init[k].shape[1]) for k in keys} for n in run.levels]
+
+
+def _diagonal(scene):
+    """Length of the scene's bounding-box diagonal (the scale search's optical depths are across it)."""
+    bbox = scene.bbox()
+    return float(np.linalg.norm(np.asarray(bbox.max) - np.asarray(bbox.min)))
 
 
 def is_monte_carlo(integrator):
