@@ -50,10 +50,10 @@ TIMING = ("solve_s: integrator.solution.solve_time; cold_s: first mi.render + dr
           "scene (solution cached, compile excluded)")
 
 
-def cube_scene(size, sigma_t=2.0, phase=None):
+def cube_scene(size, sigma_t=2.0, phase=None, albedo=ALBEDO):
     import mitsuba as mi
     T = mi.ScalarTransform4f
-    interior = {"type": "dvr", "sigma_t": sigma_t, "albedo": ALBEDO}
+    interior = {"type": "dvr", "sigma_t": sigma_t, "albedo": albedo}
     if phase:
         interior["phase"] = phase
     return mi.load_dict({

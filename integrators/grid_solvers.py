@@ -6,7 +6,7 @@ E = C·tau and the single-scattering source S_1 = a·tau·p·L·T_light (eq14) a
 the ladder's own terms (``terms.SingleScatter``: exact shadow feelers or the
 light cache, at full resolution); S_ms, the in-scattered radiance of two or
 more bounces (eq15), comes from a solver on a voxel grid and is looked up
-trilinearly:
+trilinearly (in expectation: ``grid_gather``):
 
   ``dvr_zonal``               eq16, isotropic (``optical_models.solvers.zonal``)
   ``dvr_discrete_ordinates``  S_N sweeps, ``order`` N (``solvers.ordinates``)
@@ -59,6 +59,7 @@ import numpy as np
 from optical_models.errors import InputError
 from . import media as _media
 from . import terms as _terms
+from .grid_gather import GridScatter
 from .grid_scene import EMITTER_SAMPLES, MAX_CELLS, fine_samples, parse_resolution, phase_spec, refuse_opaque_inside, scene_lights
 from .ladder import SINGLE_SCATTER_ROWS, SingleScatter, plugin_doc
 from .params import read_choice, read_number, register_integrator
@@ -116,44 +117,6 @@ def grey_lights(lights):
     return out
 
 
-class GridScatter:
-    """Source term S_ms(X, ω) = a(X)·tau(X)·(Σ_k v_k(X)·Y_k(ω) + Σ_j p(ω, ω_j)·v_j(X)) >= 0: trilinear
-    lookup over ``bbox`` of the moments v_k of the multiply scattered radiance and of the forward-peak
-    fluence v_j of the ``peaks`` lights (``delta_m.source_moments``: [z, y, x, C·(order+1)² + C·J]),
-    Y_k = dr.sh_eval(ω, order), p the medium's own phase function toward light j, times the
-    full-resolution a·tau; ω = wi, the direction the light propagates towards the sensor."""
-
-    def __init__(self, radiance, bbox, channels, order, peaks=()):
-        with dr.resume_grad():   # the march may be built under suspend_grad (a primal pass)
-            self.texture = mi.Texture3f(radiance, use_accel=False)
-        self.channels, self.order, self.peaks = channels, order, list(peaks)
-        to_world = mi.ScalarAffineTransform4f().translate(bbox.min).scale(bbox.extents())
-        self.to_local = mi.AffineTransform4f(to_world.inverse())
-        self.bbox = mi.BoundingBox3f(mi.Point3f(bbox.min), mi.Point3f(bbox.max))
-
-    def __call__(self, ctx, p, wi, sigma_t, albedo, emission, medium, active):
-        from optical_models.solvers.grid import DirectionalLight
-        p = mi.Point3f(dr.detach(p))
-        inside = mi.Bool(active) & self.bbox.contains(p)
-        v = self.texture.eval(self.to_local @ p, inside)
-        nc, nsh = self.channels, (self.order + 1) ** 2
-        y = dr.sh_eval(dr.normalize(mi.Vector3f(dr.detach(wi))), self.order)
-        phases = []
-        for light in self.peaks:       # toward the light: -its propagation direction, or its position
-            if isinstance(light, DirectionalLight):
-                wo = mi.Vector3f(*[-float(c) for c in np.asarray(light.direction) / np.linalg.norm(light.direction)])
-            else:
-                wo = dr.normalize(mi.Point3f(*[float(c) for c in light.position]) - p)
-            phases.append(_terms.phase_value(ctx, medium, p, dr.detach(wi), wo, inside))
-        base = nc * nsh
-
-        channels = [min(i, nc - 1) for i in range(dr.size_v(mi.Spectrum))]
-        s = mi.Spectrum(*[sum(v[c * nsh + k] * y[k] for k in range(nsh)) for c in channels])
-        for j, pv in enumerate(phases):
-            s += pv * mi.Spectrum(*[v[base + j * nc + c] for c in channels])
-        return dr.select(inside, albedo * sigma_t * dr.maximum(s, 0), 0)
-
-
 class GridSolverIntegrator(SingleScatter):
     """E + S_1 (ladder terms) + S_ms from ``solve`` (see the module docstring)."""
 
@@ -175,6 +138,7 @@ class GridSolverIntegrator(SingleScatter):
             self.settings["method"] = read_choice(props, n, "method", self.methods[0], self.methods)
         self.emitter_samples = int(read_number(props, n, "emitter_samples", EMITTER_SAMPLES, int, lo=1, hi=4096))
         self.export = props.get("export", "")
+        self.stochastic = read_choice(props, n, "gather", "stochastic", ("stochastic", "trilinear")) == "stochastic"
         self.solution, self._state, self.radiance, self._grey = None, None, None, False
 
     orders, default_order, methods = (), None, ()
@@ -310,7 +274,7 @@ class GridSolverIntegrator(SingleScatter):
     def source(self, scene):
         radiance, bbox = self.solve_scene(scene)
         return _terms.add(super().source(scene), GridScatter(radiance, bbox, self._texture_channels, self._sh_order,
-                                                                   self._peaks))
+                                                                   self._peaks, self.stochastic))
 
     def marcher(self, scene):
         if self._cache[0] is scene and self._state != (id(scene), _state(scene)):
@@ -335,6 +299,11 @@ GRID_ROWS = """\
        - |int|
        - Solver lights per area light or envmap (sampled from the medium's centre), 1..4096
          (Default: 64)
+     * - gather
+       - |string|
+       - Lookup of the grid in the march: ``stochastic`` (one texel drawn with its trilinear weight:
+         the trilinear value in expectation, an eighth of the fetches) or ``trilinear``
+         (deterministic) (Default: ``stochastic``)
      * - export
        - |string|
        - Write the multiply scattered radiance L_ms as a Mitsuba .vol to this path (Default: none)
@@ -348,7 +317,8 @@ GRID_ROWS = """\
 
 GRID_PROSE = """\
 g(X, ω) = E + S_1 + S_ms (module docstring): E and S_1 are the ``dvr_single_scatter`` terms at full
-resolution, S_ms = a·tau·L_ms the solver's multiple scattering on the grid, looked up trilinearly.
+resolution, S_ms = a·tau·L_ms the solver's multiple scattering on the grid, looked up trilinearly
+(in expectation: ``gather``).
 Opaque surfaces are lit as by the rungs (one emitter sample, volpath's one bounce).
 
 Lights: directional, point and constant emitters enter the solve as they are; area, spot and envmap

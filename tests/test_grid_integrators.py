@@ -192,7 +192,7 @@ def test_every_solver_parameter_in_the_table_is_read():
     from integrators import grid_solvers, params
     values = dict(step_size=0.1, quadrature="linear", jitter=True, rr_threshold=0.01, max_steps=10, surfaces="black",
                   max_depth=2, rr_depth=3, shadows=False, shadow_mode="cache", cache_resolution=8, resolution="4 4 2",
-                  max_cells=64, export="", tol=1e-3, max_iter=20, emitter_samples=4)
+                  max_cells=64, export="", tol=1e-3, max_iter=20, emitter_samples=4, gather="trilinear")
     orders = {"dvr_zonal": None, "dvr_discrete_ordinates": 2, "dvr_pn": 3}
     methods = {"dvr_zonal": "gmres", "dvr_discrete_ordinates": "source_iteration", "dvr_pn": None}
     for cls in (grid_solvers.Zonal, grid_solvers.DiscreteOrdinates, grid_solvers.SphericalHarmonics):
@@ -229,3 +229,20 @@ def test_rgb_albedo_multiple_mc_renders_twice():
     for spp in (1, 4):
         mean = np.array(mi.render(scene, integrator=integ, spp=spp, seed=2)).mean(axis=(0, 1))
         assert np.all(np.isfinite(mean)) and mean[0] > mean[1] > mean[2] > 0, mean
+
+
+def test_stochastic_gather_is_the_trilinear_one_in_expectation():
+    """gather = "stochastic" (one texel drawn with its trilinear weight) has the trilinear gather's
+    expectation: on a coarse 4³ zonal grid (neighbouring texels differ most), the image means of
+    8 renders per mode (independent seeds) agree by a two-sample t test, |t| < 4.5 (14 degrees of
+    freedom: false-failure rate ~5e-4). Measured: t = 0.03; the jitter without its half-texel
+    shift (nearest texel of X + u/res, biased by half a texel) gave t = 7.4."""
+    scene = cube(size=12)
+    means = {}
+    for gather in ("stochastic", "trilinear"):
+        integ = mi.load_dict({"type": "dvr_zonal", "resolution": 4, "gather": gather})
+        means[gather] = np.array([np.array(mi.render(scene, integrator=integ, spp=4, seed=s)).mean()
+                                  for s in range(8)])
+    a, b = means["stochastic"], means["trilinear"]
+    t = (a.mean() - b.mean()) / np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
+    assert abs(t) < 4.5, (t, a.mean(), b.mean())

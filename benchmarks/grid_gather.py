@@ -1,0 +1,160 @@
+"""The grid solvers' final gather against ``dvr_single_scatter`` at equal spp (issue 13: the gather
+of a grid solver must cost no more than single scattering on the same scene).
+
+A grid solver's render after its solve (cached, so warm renders do not re-solve) is
+E + S_1 + S_ms: the ``dvr_single_scatter`` terms plus the grid lookup S_ms, so the render
+can only match single scattering if the lookup is nearly free. Scene: the HG cube of
+``benchmarks.grid_solvers`` (sigma_t 1.5 over [-1, 1]^3, HG g = 0.5, sun), 32x32, grey
+(albedo 0.9: solved on one channel, a one-channel gather texture) and RGB (albedo
+0.9 / 0.8 / 0.7: three channels). For S4, S8, P1 and zonal at ``--resolution`` and both
+``gather`` modes (stochastic: one texel drawn with its trilinear weight; trilinear: the eight
+corners), ``--rounds`` rounds of warm renders are timed side by side in this one process
+(single scattering, stochastic, trilinear, interleaved; mi.render + dr.eval + dr.sync_thread,
+the first render of each compiled and excluded) and the medians compared: ratio = median
+grid render / median single-scatter render of the same scene.
+
+Profile per configuration (Dr.Jit kernel history of one warm render): kernels launched, the
+largest kernel's IR operation count, texture channels (stored; Dr.Jit pads a texel to the next
+power of two and fetches it as one packet) and texels fetched per lookup. noise_rel_l2: each
+image's noise at ``--spp`` (relative L2 difference of the last two rounds' images over sqrt 2);
+added_noise = sqrt(noise_stochastic² - noise_trilinear²), the noise the stochastic lookup adds.
+
+Run:  python -m benchmarks.grid_gather [--resolution 16] [--spp 16] [--rounds 5]
+Writes benchmarks/results/grid_gather.json and benchmarks/charts/grid_gather.png.
+"""
+import argparse
+import time
+import warnings
+
+import numpy as np
+
+from benchmarks.common import save_chart, subplots, write_results
+from optical_models.app import bench
+
+MODELS = [("S4", "dvr_discrete_ordinates", {"order": 4}), ("S8", "dvr_discrete_ordinates", {"order": 8}),
+          ("P1", "dvr_pn", {"order": 1}), ("zonal", "dvr_zonal", {})]
+ALBEDOS = {"grey": 0.9, "rgb": [0.9, 0.8, 0.7]}
+GATHERS = ("stochastic", "trilinear")
+
+
+def scene(albedo, size):
+    from benchmarks import grid_solvers
+    value = albedo if np.isscalar(albedo) else {"type": "rgb", "value": albedo}
+    return grid_solvers.cube_scene(size, 1.5, {"type": "hg", "g": 0.5}, value)
+
+
+def timed(scene, integrator, spp, seed):
+    import drjit as dr
+    import mitsuba as mi
+    t0 = time.perf_counter()
+    img = mi.render(scene, integrator=integrator, spp=spp, seed=seed)
+    dr.eval(img)
+    dr.sync_thread()
+    return np.array(img, np.float64), time.perf_counter() - t0
+
+
+def kernels(render):
+    """(kernels launched, largest operation count) of one warm render."""
+    import drjit as dr
+    dr.kernel_history()                                  # drain
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        render()
+        hist = [h for h in dr.kernel_history() if "operation_count" in h]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return len(hist), max((int(h["operation_count"]) for h in hist), default=0)
+
+
+def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
+    import drjit as dr
+    import mitsuba as mi
+    sc = scene(ALBEDOS[albedo_name], size)
+    ss = mi.load_dict({"type": "dvr_single_scatter"})
+    integ = mi.load_dict(dict(type=model, resolution=resolution, **params))
+
+    def render(kind, seed):                 # one solve serves both gathers: only the march is rebuilt
+        if kind == "single_scatter":
+            return timed(sc, ss, spp, seed)
+        if integ.stochastic != (kind == "stochastic"):
+            integ.stochastic, integ._cache = kind == "stochastic", (None, None)
+        return timed(sc, integ, spp, seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        solve = render(GATHERS[0], 0)[1]
+        for k in GATHERS[1:] + ("single_scatter",):
+            render(k, 0)
+        times = {k: [] for k in ("single_scatter",) + GATHERS}
+        images = {k: [] for k in times}
+        for r in range(rounds):
+            for k in times:
+                img, t = render(k, 1 + r)
+                times[k].append(t)
+                images[k] = images[k][-1:] + [img]
+        prof = {}
+        for k in times:
+            render(k, 99)
+            prof[k] = kernels(lambda: render(k, 99))
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    g0 = integ
+    channels = int(g0.radiance.shape[-1])
+    row = {"solver": label, "model": model, "params": dict(params, resolution=resolution), "albedo": albedo_name,
+           "first_render_s": solve, "solve_s": float(g0.solution.solve_time), "texture_channels": channels,
+           "texture_channels_padded": 1 << (channels - 1).bit_length(), "times_s": times, "median_s": med,
+           "ratio": {g: med[g] / med["single_scatter"] for g in GATHERS},
+           "kernels": {k: {"launched": n, "max_ops": ops} for k, (n, ops) in prof.items()},
+           "texels_per_lookup": {"stochastic": 1, "trilinear": 8},
+           "noise_rel_l2": {k: bench.rel_l2(*v) / np.sqrt(2) for k, v in images.items()}}
+    row["added_noise"] = float(np.sqrt(max(row["noise_rel_l2"]["stochastic"] ** 2 - row["noise_rel_l2"]["trilinear"] ** 2, 0)))
+    log("%-5s %-4s solve %6.1f s  ss %.3f s  stochastic %.3f s (x%.2f)  trilinear %.3f s (x%.2f)  "
+        "channels %d->%d  ops %d / %d / %d  noise %.4f" % (
+            label, albedo_name, row["solve_s"], med["single_scatter"], med["stochastic"], row["ratio"]["stochastic"],
+            med["trilinear"], row["ratio"]["trilinear"], channels, row["texture_channels_padded"],
+            *(row["kernels"][k]["max_ops"] for k in times), row["added_noise"]))
+    dr.flush_kernel_cache()
+    dr.flush_malloc_cache()
+    return row
+
+
+def chart(result):
+    fig, ax = subplots(figsize=(8, 4.2))
+    rows = result["rows"]
+    x = np.arange(len(rows))
+    for i, g in enumerate(GATHERS):
+        ax.bar(x + (i - 0.5) * 0.38, [r["ratio"][g] for r in rows], 0.38, label="gather = %s" % g)
+    ax.axhline(1.0, color="k", lw=1, ls="--", label="dvr_single_scatter (target: <= 1)")
+    ax.set_xticks(x, ["%s %s" % (r["solver"], r["albedo"]) for r in rows], fontsize=8)
+    ax.set_ylabel("warm render time / dvr_single_scatter's (medians)")
+    ax.set_title("grid gather vs single scattering, HG cube %d², %d spp, %s³ (%s, load %.1f)" % (
+        result["size"], result["spp"], result["resolution"], result["date"][:16], result["loadavg_start"][0]),
+        fontsize=8)
+    ax.legend(fontsize=7)
+    ax.grid(True, axis="y", lw=0.3)
+    fig.tight_layout()
+    save_chart(fig, "grid_gather")
+
+
+def main(argv=None):
+    import os
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=32)
+    ap.add_argument("--resolution", type=int, default=16)
+    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--models", default=",".join(m[0] for m in MODELS))
+    a = ap.parse_args(argv)
+    import optical_models as om
+    om.use()
+    load = list(os.getloadavg())
+    rows = [run(label, model, params, alb, a.size, a.resolution, a.spp, a.rounds, print)
+            for label, model, params in MODELS if label in a.models.split(",") for alb in ALBEDOS]
+    result = dict(bench.bench_metadata(a.size, False), loadavg_start=load, size=a.size, resolution=a.resolution,
+                  spp=a.spp, rounds=a.rounds, rows=rows,
+                  timing="median over rounds of warm mi.render + dr.eval + dr.sync_thread, interleaved "
+                         "single scatter / stochastic / trilinear in one process")
+    write_results("grid_gather", result)
+    chart(result)
+
+
+if __name__ == "__main__":
+    main()
