@@ -18,9 +18,10 @@ a' = (1 - f)·a/(1 - a f), the truncated phase function; L = N/2 for S_N, 1 for 
 (delta-Eddington), 3 for SP3, 0 for zonal, the similarity relation f = g). The grid stores
 the moments of the multiply scattered *radiance*, not of the source: the spherical-harmonic
 moments c_lm of the scaled solve's collided radiance (S_N: projected from its ordinates, up to
-l = N/2; P-N: fluence and net flux, l <= 1; zonal: l = 0), times the *unscaled* phase moments
-g_l, plus, per point or directional light, the fluence phi'_d - phi_d that the scaled problem
-counts as unscattered although it went through the forward peak. The march evaluates
+l = N/2; P1: fluence and net flux, l <= 1; SP3: also its l = 2, 3 moments along the local slab
+normal; zonal: l = 0), times the *unscaled* phase moments g_l, plus, per point or directional
+light, the fluence phi'_d - phi_d that the scaled problem counts as unscattered although it went
+through the forward peak. The march evaluates
 
     S_ms(X, ω) = a(X)·tau(X)·[Σ_lm g_l c_lm(X) Y_lm(ω) + Σ_j p(ω, ω_j)·(phi'_d - phi_d)_j(X)]
 
@@ -400,14 +401,14 @@ class SphericalHarmonics(GridSolverIntegrator):
 The collided fluence of eq15 in the P1 (diffusion) or SP3 approximation, solved by
 preconditioned conjugate gradients; the phase function enters through its Legendre moments,
 delta-M scaled (P1: delta-Eddington, f = g²; SP3: f = g⁴); fluence and net flux (l <= 1)
-reach the gather.
+reach the gather, for SP3 also its l = 2, 3 moments along the local slab normal (l <= 3).
 Diffusion is poor in thin or strongly absorbing media and near boundaries.
 """)
     name = "dvr_pn"
     orders, default_order, default_tol, default_max_iter = (1, 3), 1, 1e-5, 2000
 
     def angular(self):
-        return self.order, 1                        # P1: delta-Eddington; SP3: f = g^4; both store J_c
+        return self.order, self.order               # P1: delta-Eddington, l <= 1; SP3: f = g^4, l <= 3
 
     def solve(self, gm, lights, phase):
         from optical_models.solvers.harmonics import solve_pn

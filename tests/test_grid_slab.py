@@ -153,3 +153,15 @@ def test_mcml_ordinates_delta_m():
     r = mcml(grid("dvr_discrete_ordinates", 8, order=8), "top")
     t = mcml(grid("dvr_discrete_ordinates", 8, order=8), "bottom")
     assert abs(r) < 0.035 and abs(t) < 0.02, (r, t)
+
+
+def test_mcml_sp3_higher_moments():
+    """SP3, nz 8: measured diffuse R -0.98%, total T -0.16% (8192 x 4 meter samples; standard error
+    0.16%, 0.26%). Before the first-collision source's l = 2, 3 moments entered the phi_2 equation and
+    the gather took SP3's l = 2, 3 moments (along the slab normal), R was +7.7% at nz 8 and +18.7% at
+    nz 32 (a fluence 20% high cancelling the l <= 1 gather's truncation, -16% even on the exact field);
+    with the sources but the l <= 1 gather R was -22.8%. Tolerance R 3%, T 2% (both fail)."""
+    need("dvr_pn")
+    r = mcml(grid("dvr_pn", 8, order=3), "top")
+    t = mcml(grid("dvr_pn", 8, order=3), "bottom")
+    assert abs(r) < 0.03 and abs(t) < 0.02, (r, t)

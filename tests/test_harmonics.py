@@ -182,21 +182,24 @@ def hg_cube():
 @pytest.mark.parametrize("order", [1, 3])
 def test_hg_phase_closer_to_ordinates_than_isotropic_treatment(hg_cube, order):
     # measured L1 error of the multiple scattering against S8: P1 0.070 (isotropic-treated 0.340),
-    # SP3 0.138 (0.388); the transport-corrected D without the first-moment source Q1 is as bad as
-    # the isotropic treatment (P1 0.322, total -27%), so Q1 is what matters
+    # SP3 0.094, total -5.3% (0.138, +8.8% before its l = 2, 3 sources; 0.388 isotropic-treated); the
+    # transport-corrected D without the first-moment source Q1 is as bad as the isotropic treatment
+    # (P1 0.322, total -27%), so Q1 is what matters
     m, light, ref = hg_cube
     iso, _ = solve(m, light, order)
     hg, warns = solve(m, light, order, phase=("hg", 0.7))
     assert hg.converged and not warns
     e_iso, e_hg = l1(multiple(iso), ref), l1(multiple(hg), ref)
-    assert e_hg < (0.09, 0.17)[order // 3] and e_hg < 0.5 * e_iso, (e_hg, e_iso)
-    assert abs(multiple(hg).sum() / ref.sum() - 1) < (0.03, 0.11)[order // 3]   # measured +1.5%, +8.8%
+    assert e_hg < (0.09, 0.12)[order // 3] and e_hg < 0.5 * e_iso, (e_hg, e_iso)
+    assert abs(multiple(hg).sum() / ref.sum() - 1) < (0.03, 0.08)[order // 3]   # measured +1.5%, -5.3%
 
 
-def test_hg_gradient_matches_finite_differences():
+@pytest.mark.parametrize("order", [1, 3])
+def test_hg_gradient_matches_finite_differences(order):
+    # SP3: through the l = 2, 3 sources along the slab normal (from the direct fluence's gradient)
     def loss(scale):
         m = grid.GridMedium(jnp.full((6, 6, 6), 1.3) * scale, 0.8, 0.0, SP)
-        return jnp.sum(harmonics.solve_pn(m, SUN, order=1, phase=("hg", 0.6), tol=1e-6).scatter)
+        return jnp.sum(harmonics.solve_pn(m, SUN, order=order, phase=("hg", 0.6), tol=1e-6).scatter)
     g = jax.grad(loss)(1.0)
     fd = (loss(1.01) - loss(0.99)) / 0.02
     assert abs(g - fd) < 0.01 * abs(fd)

@@ -86,6 +86,17 @@ def peak_lights(lights):
     return local if len(local) <= PEAK_LIGHTS else []
 
 
+def sh_polynomial(basis, l, normal):
+    """Y_lm(n) [R, 2l + 1] at unit vectors n [R, 3] (jnp, differentiable) for the real spherical
+    harmonics of ``basis``: Y_lm is a homogeneous polynomial of degree l on the sphere, its monomial
+    coefficients fitted (least squares, exact) to ``basis`` at 64 Fibonacci directions."""
+    dirs, _ = grid.fibonacci_sphere(64)
+    powers = [(a, b, l - a - b) for a in range(l + 1) for b in range(l + 1 - a)]
+    mono = lambda v, xp: xp.stack([v[:, 0] ** a * v[:, 1] ** b * v[:, 2] ** c for a, b, c in powers], -1)
+    coef = np.linalg.lstsq(mono(dirs, np), basis(dirs)[:, l * l:(l + 1) ** 2], rcond=None)[0]
+    return mono(normal, jnp) @ jnp.asarray(coef, jnp.float32)
+
+
 def collided_moments(solution, real, lights, basis, order, fill):
     """(c_lm [z, y, x, C, (order+1)²] of the module docstring, peak [z, y, x, C, J]: phi'_d - phi_d
     of the J ``peak_lights``) for ``solution`` (a solve of the scaled medium) and the ``real``
@@ -109,6 +120,12 @@ def collided_moments(solution, real, lights, basis, order, fill):
         A = basis(np.eye(3))[:, 1:4]                                   # [axis a, m]
         J = jnp.moveaxis(solution.flux_ms.reshape(3, n, nc), 0, -1)
         higher = higher.at[..., :3].set(J @ jnp.asarray(A, jnp.float32))
+        slab = solution.info.get("slab_moments")
+        if slab is not None and order >= 2:                            # SP3: c_lm = f_l·Y_lm(n), l = 2, 3
+            normal = jnp.moveaxis(slab[0].reshape(3, n), 0, -1)
+            for l, f in ((2, slab[1]), (3, slab[2]))[:order - 1]:
+                y = sh_polynomial(basis, l, normal)                    # [n, 2l + 1]
+                higher = higher.at[..., l * l - 1:(l + 1) ** 2 - 1].set(f.reshape(n, nc)[..., None] * y[:, None, :])
     c = jnp.concatenate([c0[..., None], higher], -1)
     peaks = []
     if real is not None:                                               # scaled: the forward-peak light

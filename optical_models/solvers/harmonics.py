@@ -27,24 +27,37 @@ index), composite moments phi_1 = f_0 + 2 f_2, phi_2 = 3 f_2 (f_l the Legendre m
 phi_c = phi_1 - (2/3) phi_2:
 
     -∇·(1/(3 sigma_a1) ∇phi_1) + sigma_a phi_1 - (2/3) sigma_a phi_2 = Q - ∇·(Q1/sigma_a1)
-    -∇·(1/(7 sigma_a3) ∇phi_2) + ((4/9) sigma_a + (5/9) sigma_a2) phi_2 - (2/3) sigma_a phi_1 = -(2/3) Q
-    (1/2) phi_1 - J_1·n = (1/8) phi_2,   (7/24) phi_2 + 1/(7 sigma_a3) ∂phi_2/∂n = (1/8) phi_1,
-    J_1 = -1/(3 sigma_a1) ∇phi_1 + Q1/sigma_a1.
+    -∇·(1/(7 sigma_a3) ∇phi_2) + ((4/9) sigma_a + (5/9) sigma_a2) phi_2 - (2/3) sigma_a phi_1
+                                                        = -(2/3) Q + (5/3) q2 - ∇·(Q3/sigma_a3)
+    (1/2) phi_1 - J_1·n = (1/8) phi_2,   (7/24) phi_2 - J_3·n = (1/8) phi_1,
+    J_1 = -1/(3 sigma_a1) ∇phi_1 + Q1/sigma_a1,   J_3 = -1/(7 sigma_a3) ∇phi_2 + Q3/sigma_a3
 
-Approximated in SP3: the second and third angular moments q2, q3 of the first-collision source
-(in a slab sigma_s·g_l·phi_d·P_l(μ_light); in 3D tensors with no SP_N counterpart) are left out,
-so for a directional light SP3 keeps Q and Q1 only (what P1 keeps).  Measured on an 8^3 cube (tau 1 per voxel,
-albedo 0.9, sun (0.3, 0.2, -1)) against S8 ordinates with the same phase, L1 error of the
-multiple scattering: HG 0.7 P1 0.070 (isotropic-treated 0.340; transport D without Q1 0.322),
-SP3 0.138 (0.388); HG -0.5 P1 0.133 (0.152); blinn P1 0.110 (0.140); isotropic P1 0.062,
-SP3 0.144.
+(the P3 moment equations of a slab with source moments q_l, the currents J_1 = f_1, J_3 = f_3).
+The first-collision source's moments l = 2, 3 (``source_moments``) are the slab's m = 0 moments
+sigma_s·g_l·phi_d·P_l(n·ω_light) along the local slab normal n (``slab_normal``: the direction in
+which the uncollided fluence falls, exact for a slab under any beam; in 3D a locally planar
+approximation, as SP_N itself): q2 a scalar, Q3 = q3·n.  The gather takes SP3's moments up to
+l = 3: f_0 = phi_c, f_1 = J_1 (a vector: c_1m = Y_1m(J_1)), f_2 = phi_2/3 and f_3 = n·J_3 along
+n (c_lm = f_l·Y_lm(n); ``delta_m.collided_moments``).  Measured on the MCML slab (HG 0.75, normal
+incidence, delta-M f = g^4; benchmarks/grid_slab.py): diffuse R +7.7% / +18.7% at nz 8 / 32
+without the l = 2, 3 sources (a fluence ~20% high, which cancelled the l <= 1 gather's truncation:
+-16% even on the exact transport field), -23% with them but the l <= 1 gather, -1.0% / -2.0%
+with both.  Measured on an 8^3 cube (tau 1 per voxel, albedo 0.9, sun (0.3, 0.2, -1)) against S8
+ordinates with the same phase, L1 error of the multiple scattering: HG 0.7 P1 0.070
+(isotropic-treated 0.340; transport D without Q1 0.322), SP3 0.094 (0.138 without the l = 2, 3
+sources, 0.089 with n = z, 0.136 with n = ω_light; 0.388 isotropic-treated); HG -0.5 P1 0.133
+(0.152); blinn P1 0.110 (0.140); isotropic P1 0.062, SP3 0.144.  The sky's higher moments are
+neglected (isotropic sky light keeps Q only).
 
 SP3 (not full P3) is what P_N volume renderers commonly use; it is exact P3 in slab geometry.
 
 Discretisation: cell-centred finite volumes on the voxels (piecewise-constant medium), harmonic
 mean face diffusion coefficients, the boundary faces closed by the Marshak relation through the
-half cell; ∇·(3D·Q1) as the flux 3 D_f·mean(Q1) through interior faces and the source part of the
-Marshak current through boundary faces (``_moment_source``).  The operator is symmetric
+half cell; ∇·(3D·Q1) (and ∇·(7 D_2·Q3)) as the flux 3 D_f·mean(Q1) through interior faces and the
+source part of the Marshak current through boundary faces (``_moment_source``); the cell currents
+J_1, J_3 as the mean of the cell's two face currents per axis, the boundary faces' from the
+Marshak relation (``currents``; a one-sided gradient there put the MCML top cell's J at 0.49
+instead of ~0.01).  The operator is symmetric
 positive definite (the SP3 coupling and boundary matrices are symmetric), solved matrix-free by
 Jacobi-preconditioned conjugate gradients to a true relative 2-norm residual tol (own loop under
 jax.lax.custom_linear_solve, see _pcg); jax.grad flows through its implicit adjoint.  Smoke at 12
@@ -181,35 +194,39 @@ def _operator_sp3(sig_a, sig_a2, D1, D2, spacing, shape):
     return apply, diag
 
 
-def _moment_source(Q1, D1, D2, spacing, order):
-    """-∇·(3 D1 Q1) of the first-moment source Q1 [3 (x, y, z), z, y, x, C], finite volumes, [order-rows, ...].
+def _moment_source(Q1, Q3, D1, D2, spacing, order):
+    """-∇·(3 D1 Q1) and -∇·(7 D2 Q3) of the vector sources Q1, Q3 [3 (x, y, z), z, y, x, C] (Q3 SP3 only,
+    None: absent), finite volumes, [order-rows, ...].
 
-    Interior faces: the flux 3 D_f mean(Q1) (D_f the harmonic mean, as for the diffusion); boundary
-    faces: the source part of the Marshak current through the half cell, B G^-1 (3 D1 Q1·n, 0).
-    For SP3 the phi_1 row gets the interior term, both rows the boundary term."""
+    Interior faces: the flux 3 D_f mean(Q1) into the phi_1 row, 7 D_f mean(Q3) into the phi_2 row (D_f
+    the harmonic mean, as for the diffusion); boundary faces: the source part of the Marshak current
+    through the half cell, B G^-1 (3 D1 Q1·n, 7 D2 Q3·n), into both rows."""
     rows = [0.0, 0.0]
+    terms = [(0, 3.0, Q1, D1)] + ([(1, 7.0, Q3, D2)] if Q3 is not None else [])
     for comp, ax, h in ((0, 2, spacing[0]), (1, 1, spacing[1]), (2, 0, spacing[2])):
-        q = Q1[comp]
-        n = q.shape[ax]
-        lo = jax.lax.slice_in_dim(D1, 0, n - 1, axis=ax)
-        hi = jax.lax.slice_in_dim(D1, 1, n, axis=ax)
-        qf = 0.5 * (jax.lax.slice_in_dim(q, 0, n - 1, axis=ax) + jax.lax.slice_in_dim(q, 1, n, axis=ax))
-        flux = 3 * 2 * lo * hi / (lo + hi) * qf                   # along +axis through interior faces
-        pad_hi, pad_lo = [(0, 0)] * 4, [(0, 0)] * 4
-        pad_hi[ax], pad_lo[ax] = (0, 1), (1, 0)
-        rows[0] = rows[0] - (jnp.pad(flux, pad_hi) - jnp.pad(flux, pad_lo)) / h
+        n = Q1.shape[ax + 1]
         side = np.zeros(n)
-        side[-1] += 1.0                                           # outward normal +axis: Q1·n = q
-        side[0] -= 1.0                                            # -axis: Q1·n = -q
+        side[-1] += 1.0                                           # outward normal +axis: Q·n = q
+        side[0] -= 1.0                                            # -axis: Q·n = -q
         shape = [1, 1, 1, 1]
         shape[ax] = n
-        qn = jnp.asarray(side.reshape(shape), q.dtype) * q
-        if order == 1:
-            rows[0] = rows[0] - 3 * D1 * qn / (h + 4 * D1)        # (1/h)·B·(h/2D)·3 D Q1·n, B = 2D h/(h+4D)/h
-        else:
-            B11, B12, _ = _marshak_sp3(D1, D2, h)
-            rows[0] = rows[0] - 1.5 * B11 * qn                    # (1/h)·B·G^-1·(3 D1 Q1·n, 0)
-            rows[1] = rows[1] - 1.5 * B12 * qn
+        side = jnp.asarray(side.reshape(shape), Q1.dtype)
+        pad_hi, pad_lo = [(0, 0)] * 4, [(0, 0)] * 4
+        pad_hi[ax], pad_lo[ax] = (0, 1), (1, 0)
+        for row, k, Q, D in terms:
+            q = Q[comp]
+            lo = jax.lax.slice_in_dim(D, 0, n - 1, axis=ax)
+            hi = jax.lax.slice_in_dim(D, 1, n, axis=ax)
+            qf = 0.5 * (jax.lax.slice_in_dim(q, 0, n - 1, axis=ax) + jax.lax.slice_in_dim(q, 1, n, axis=ax))
+            flux = k * 2 * lo * hi / (lo + hi) * qf               # along +axis through interior faces
+            rows[row] = rows[row] - (jnp.pad(flux, pad_hi) - jnp.pad(flux, pad_lo)) / h
+            qn = side * q
+            if order == 1:
+                rows[0] = rows[0] - 3 * D1 * qn / (h + 4 * D1)    # (1/h)·B·(h/2D)·3 D Q1·n, B = 2D h/(h+4D)/h
+            else:                                                 # (1/h)·B·G^-1·(.., k D Q·n, ..), G^-1 k D = k h/2
+                B11, B12, B22 = _marshak_sp3(D1, D2, h)
+                rows[0] = rows[0] - 0.5 * k * (B11 if row == 0 else B12) * qn
+                rows[1] = rows[1] - 0.5 * k * (B12 if row == 0 else B22) * qn
     return jnp.stack(rows) if order == 3 else rows[0][None]
 
 
@@ -256,8 +273,8 @@ def _pcg(matvec, b, diag, tol, max_iter, every=20):
     return x, (k, done)
 
 
-@functools.partial(jax.jit, static_argnums=(6, 7, 8, 9))
-def _collided(sig_a, sig_a1, sig_a2, sig_a3, Q, Q1, spacing, order, tol, max_iter):
+@functools.partial(jax.jit, static_argnums=(8, 9, 10, 11))
+def _collided(sig_a, sig_a1, sig_a2, sig_a3, Q, Q1, q2, Q3, spacing, order, tol, max_iter):
     """Collided fluence [z, y, x, C], CG steps, CG success, relative residual of the unscaled system.
 
     sig_a1, sig_a3: the (floored) transport extinctions of the diffusion coefficients, sig_a2 SP3's."""
@@ -268,34 +285,98 @@ def _collided(sig_a, sig_a1, sig_a2, sig_a3, Q, Q1, spacing, order, tol, max_ite
     else:
         D2 = 1.0 / (7 * sig_a3)
         apply, diag = _operator_sp3(sig_a, sig_a2, D1, D2, spacing, sig_a.shape[:3])
-        b = jnp.stack([Q, -2.0 / 3.0 * Q])
+        b = jnp.stack([Q, -2.0 / 3.0 * Q + (0.0 if q2 is None else 5.0 / 3.0 * q2)])
     if Q1 is not None:
-        b = b + _moment_source(Q1, D1, None if order == 1 else D2, spacing, order)
+        b = b + _moment_source(Q1, Q3 if order == 3 else None, D1, None if order == 1 else D2, spacing, order)
     x, (steps, ok) = jax.lax.custom_linear_solve(apply, b, lambda mv, rhs: _pcg(mv, rhs, diag, tol, max_iter),
                                                  symmetric=True, has_aux=True)
     res = jnp.linalg.norm(apply(x) - b) / jnp.maximum(jnp.linalg.norm(b), 1e-30)
     phi_c = x[0] if order == 1 else x[0] - 2.0 / 3.0 * x[1]
-    return phi_c, x[0], steps, ok, res
+    return phi_c, x, currents(x, Q1, Q3, D1, None if order == 1 else D2, spacing, order), steps, ok, res
 
 
-def collided_flux(phi_1, Q1, sig_a1, spacing):
-    """Net flux of the collided radiance, J = -∇phi_1/(3 sigma_a1) + Q1/sigma_a1 (P1's Fick law; SP3's
-    J_1), [3 (x, y, z), z, y, x, C]; central differences inside, one-sided at the boundary."""
-    out = []
+def currents(x, Q1, Q3, D1, D2, spacing, order):
+    """Cell-centred currents of the finite-volume solution x [rows, z, y, x, C]: the mean of each
+    cell's two face currents per axis, interior faces -D_f ∂x/∂n + k D_f mean(Q), boundary faces the
+    Marshak current through the half cell (B Φ + (h/2)·B·(3 Q1·n, 7 Q3·n), ``_moment_source``; k = 3, Q = Q1
+    for the phi_1 row: the net flux J = f_1; k = 7, Q = Q3 for SP3's phi_2 row: its l = 3 moment
+    f_3); [rows, 3 (x, y, z), z, y, x, C]. Q1, Q3 may be None (no source)."""
+    rows = x.shape[0]
+    D = [D1, D2][:rows]
+    src = [(3.0, Q1), (7.0, Q3)][:rows]
+    out = [[None] * 3 for _ in range(rows)]
     for comp, ax, h in ((0, 2, spacing[0]), (1, 1, spacing[1]), (2, 0, spacing[2])):
-        grad = jnp.gradient(phi_1, h, axis=ax) if phi_1.shape[ax] > 1 else jnp.zeros_like(phi_1)
-        out.append(-grad / (3 * sig_a1) + (0.0 if Q1 is None else Q1[comp] / sig_a1))
-    return jnp.stack(out)
+        n = x.shape[ax + 1]
+        if order == 1:
+            B = [[2 * D1 / (h + 4 * D1)]]
+        else:
+            B11, B12, B22 = _marshak_sp3(D1, D2, h)
+            B = [[B11, B12], [B12, B22]]
+        for r in range(rows):
+            lo = jax.lax.slice_in_dim(D[r], 0, n - 1, axis=ax)
+            hi = jax.lax.slice_in_dim(D[r], 1, n, axis=ax)
+            Df = 2 * lo * hi / (lo + hi)
+            inner = -Df * jnp.diff(x[r], axis=ax) / h
+            k, Q = src[r]
+            if Q is not None:
+                q = Q[comp]
+                inner = inner + k * Df * 0.5 * (jax.lax.slice_in_dim(q, 0, n - 1, axis=ax)
+                                                 + jax.lax.slice_in_dim(q, 1, n, axis=ax))
+            ends = []
+            for idx, sign in ((0, -1.0), (n - 1, 1.0)):     # boundary faces; outward normal sign·axis
+                cell = lambda v: jax.lax.slice_in_dim(v, idx, idx + 1, axis=ax)
+                o = sum(cell(B[r][c]) * cell(x[c]) for c in range(rows))
+                for c, (kc, Qc) in enumerate(src):
+                    if Qc is not None:
+                        o = o + 0.5 * h * kc * cell(B[r][c]) * sign * cell(Qc[comp])
+                ends.append(sign * o)                          # along +axis
+            faces = jnp.concatenate([ends[0], inner, ends[1]], axis=ax)
+            out[r][comp] = 0.5 * (jax.lax.slice_in_dim(faces, 0, n, axis=ax)
+                                  + jax.lax.slice_in_dim(faces, 1, n + 1, axis=ax))
+    return jnp.stack([jnp.stack(o) for o in out])
 
 
-def first_moment(direct, sig_s, g1, shape):
-    """Q1 = sigma_s·g1·Σ_lights phi_d·ω_light, the first angular moment of the first-collision source,
-    [3 (x, y, z), z, y, x, C] (the sky's is neglected)."""
-    q1 = 0.0
+def slab_normal(direct, spacing):
+    """The local slab normal n [3 (x, y, z), z, y, x] of SP3's higher moments: the direction in which the
+    uncollided fluence of the point/directional lights falls, -∇Σ_c phi_d (normalised; exact for a slab
+    under any beam), where that gradient vanishes (below 1e-6 of its largest) the uncollided flux
+    Σ phi_d·ω_light."""
+    phi = jnp.sum(direct.fluence, -1)
+    grad = [jnp.gradient(phi, h, axis=ax) if phi.shape[ax] > 1 else jnp.zeros_like(phi)
+            for ax, h in ((2, spacing[0]), (1, spacing[1]), (0, spacing[2]))]
+    v = -jnp.stack(grad)
+    flux = 0.0
+    for d, phi_j in direct.components:
+        d = jnp.moveaxis(jnp.reshape(d, (-1, 3)), -1, 0)                      # [3, 1 or N]
+        flux = flux + d * jnp.sum(phi_j, -1)[None]
+    flux = jnp.broadcast_to(jnp.reshape(flux, (3, -1)), (3, phi.size)).reshape(v.shape)
+    size = jnp.sqrt(jnp.sum(v * v, 0))
+    v = jnp.where(size > 1e-6 * jax.lax.stop_gradient(jnp.max(size)), v, flux)
+    return v / jnp.maximum(jnp.sqrt(jnp.sum(v * v, 0)), 1e-30)
+
+
+def source_moments(direct, sig_s, g, shape, normal=None):
+    """(Q1, q2, Q3): the angular moments l = 1, 2, 3 of the first-collision source of the point and
+    directional lights as SP3's sources. Q1 = sigma_s·g1·Σ phi_d·ω_light (the first moment, a vector,
+    exact in 3D), and, along the local slab ``normal`` n (SP3; None: P1, q2 = Q3 = None), the scalar
+    q2 = sigma_s·g2·Σ phi_d·P_2(n·ω_light) and the vector Q3 = sigma_s·g3·Σ phi_d·P_3(n·ω_light)·n
+    (the slab's m = 0 moments: exact P3 in a slab); [3 (x, y, z), z, y, x, C] and [z, y, x, C]. The
+    sky's moments are neglected."""
+    full = (3,) + shape + (-1,)
+    q1 = q2 = q3 = 0.0
     for d, phi in direct.components:
-        d = jnp.reshape(d, (-1, 3))                                            # [1 or N, 3]
-        q1 = q1 + jnp.moveaxis(d, -1, 0)[..., None] * phi[None]                # [3, N, C]
-    return g1 * jnp.reshape(q1, (3,) + shape + (-1,)) * sig_s[None]
+        d = jnp.reshape(jnp.moveaxis(jnp.reshape(d, (-1, 3)), -1, 0), (3, -1))          # [3, 1 or N]
+        d = jnp.broadcast_to(d, (3, int(np.prod(shape)))).reshape(full[:-1])
+        phi = jnp.reshape(phi, shape + (-1,))
+        q1 = q1 + d[..., None] * phi[None]
+        if normal is not None:
+            c = jnp.sum(normal * d, 0)[..., None]
+            q2 = q2 + (1.5 * c * c - 0.5) * phi
+            q3 = q3 + (2.5 * c ** 3 - 1.5 * c) * phi
+    Q1 = float(g[1]) * q1 * sig_s[None]
+    if normal is None:
+        return Q1, None, None
+    return Q1, float(g[2]) * q2 * sig_s, float(g[3]) * normal[..., None] * (q3 * sig_s)[None]
 
 
 def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=None, tol=1e-5,
@@ -324,11 +405,16 @@ def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=N
     name = "P1" if order == 1 else "SP3"
     sig_an = [jnp.maximum(sig - float(g[l]) * sig_s, floor) for l in (1, 2, 3)]
     Q = sig_s * phi_u + 4 * np.pi * emission
-    Q1 = first_moment(direct, sig_s, float(g[1]), medium.shape) if direct.components and g[1] != 0 else None
-    phi_c, phi_1, steps, ok, res = _collided(sig_a, *sig_an, Q, Q1, medium.spacing, order, tol, max_iter)
+    Q1 = q2 = Q3 = normal = None
+    if direct.components and np.any(g[1:] != 0):
+        normal = slab_normal(direct, medium.spacing) if order == 3 else None
+        Q1, q2, Q3 = source_moments(direct, sig_s, g, medium.shape, normal)
+    phi_c, x, cur, steps, ok, res = _collided(sig_a, *sig_an, Q, Q1, q2, Q3, medium.spacing, order, tol, max_iter)
     scatter = sig_s * (phi_u + phi_c) / (4 * np.pi)
     conv = ok & (res < 10 * tol)
     info = {"order": order, "floor": floor, "moments": g, "fluence_collided": phi_c}
+    if normal is not None:       # SP3's l = 2, 3 moments along the slab normal (delta_m.collided_moments)
+        info["slab_moments"] = (normal, x[1] / 3.0, jnp.sum(normal[..., None] * cur[1], 0))
     if grid.concrete(sig):
         info["floor_fraction"] = float(np.mean(np.asarray(sig) < float(floor)))
         info["max_optical_depth"] = max_optical_depth(medium)
@@ -343,5 +429,5 @@ def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=N
     sol = grid.Solution(medium, emission, sig_s * direct.fluence / (4 * np.pi), scatter,
                         "pn/" + name, steps, res, conv, info=info,
                         sky=sig_s * (phi_u - direct.fluence) / (4 * np.pi), direct_components=direct.components,
-                        flux_ms=collided_flux(phi_1, Q1, sig_an[0], medium.spacing))
+                        flux_ms=cur[0])
     return grid.finish(sol, t0, max_iter, hint="raise max_iter")
