@@ -51,7 +51,9 @@ CASES = {
     "thick": dict(tau0=32.0, albedo=1.0, g=0.0, mu0=0.1, width=8.0, nz=(32, 64, 128), step=0.25),
     "mcml": dict(tau0=2.0, albedo=0.9, g=0.75, mu0=1.0, width=64.0, nz=(8, 16, 32), step=0.0),
 }
-FLUX_SPP, FLUX_BATCHES = 512, 4   # se ~0.5% of T (irradiancemeter direction sampling)
+FLUX_SPP, FLUX_BATCHES = 8192, 8  # meter direction sampling, fixed seeds. Measured standard errors (S8, nz 8):
+# 512 x 4: R 0.69%, T 1.57% (the R -2.17% reported at 7012b0f was that noise: -1.43% at 16384 x 8,
+# se 0.07%, T -0.49%, se 0.17%)
 # (label, plugin, params, per case: "all" of its nz, "first" only, or absent). S2/S6 at one nz keep
 # the run shorter (the harness re-solves for every measurement); S8 runs at every nz (the MCML
 # target is S8 at nz <= 32).

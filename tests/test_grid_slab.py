@@ -146,9 +146,10 @@ def mcml(integrator, side):
 
 
 def test_mcml_ordinates_delta_m():
-    """S8, nz 8: measured diffuse R -2.2%, total T -0.9% (the irradiance meters' standard error is
-    ~0.5%). Tolerance R 3.5%, T 2%: single scattering (R -84%, T -52%) and the first-moment form
-    before delta-M (R -23.5%, T -5.1%) fail it."""
+    """S8, nz 8: measured diffuse R -2.2%, total T -0.9% at these 512 x 4 meter samples (fixed seeds;
+    standard error 0.7%, 1.6%: the values at 16384 x 8 are -1.43%, -0.49%). Tolerance R 3.5%, T 2%:
+    single scattering (R -84%, T -52%) and the first-moment form before delta-M (R -23.5%, T -5.1%)
+    fail it."""
     need("dvr_discrete_ordinates")
     r = mcml(grid("dvr_discrete_ordinates", 8, order=8), "top")
     t = mcml(grid("dvr_discrete_ordinates", 8, order=8), "bottom")
