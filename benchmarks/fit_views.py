@@ -36,8 +36,8 @@ SIZE = 32
 VIEWS = (8, 16, 32, 64)
 ORBIT_VIEWS = (8, 64) # the one-circle orbit, for comparison
 TV_WEIGHTS = (0.0, 1e-5, 1e-4)   # a pilot at 8 views: 1e-6 and 1e-3 scored below 1e-5 and 1e-4
-STEPS = 20            # L-BFGS steps per coarse-to-fine level (3 levels)
-BUDGET_S = 400        # cap on one fit's wall time
+STEPS = 60            # L-BFGS steps per coarse-to-fine level (3 levels; 20 leave every fit near 43 dB on its own views)
+BUDGET_S = 600        # cap on one fit's wall time
 HELD_OUT = 8          # held_out_view(8): elevation 50 degrees, azimuth 22.5 degrees, for every N
 
 
