@@ -32,8 +32,11 @@ Stages (``TFRun.fit``):
    points (piecewise linear on a subset is piecewise linear on the full set, so a level is a
    linear subspace of the one scene's TF: fine values = P u, P the hat functions of the level's
    points at all the control positions).
-3. **Variable-projection LM** at each level until every channel's loss stops falling by RTOL
-   (coarse levels at most COARSE_STEPS steps, the full one ``max_steps``).
+3. **Variable-projection LM** at each level until every channel's loss stops falling by RTOL or
+   reaches FLOOR (a PSNR above ~100 dB). The scale search and the levels render COARSE_SPP samples
+   per pixel (a quarter of the targets' 4: their pixel positions differ, a misfit of the size of
+   the edges' aliasing) with at most COARSE_STEPS steps each; the full set of points is then
+   fitted once more at the renderer's own spp, with at most ``max_steps`` steps.
 
 Emission that no view sees (a control point whose tau and its neighbours' are ~0) is kept near its
 start value by a tiny ridge (RIDGE); such a value does not change any image.
@@ -49,7 +52,7 @@ RIDGE = 1e-6        # emission pulled towards its start, relative to the largest
 COARSE_STEPS = 8    # LM steps at most on each coarse level
 RTOL = 1e-3         # a channel has converged when an accepted step lowers its loss by less than this
 COARSE_RTOL = 3e-2  # the same on the coarse levels (their floor is the coarse TF's own misfit)
-FLOOR = 1e-13       # a channel whose MSE is below this has converged (float32 renders, ~1e-7 per pixel)
+FLOOR = 1e-10       # a channel whose loss is below this fraction of the target's mean square has converged
 CHORD = 0.25        # a step that cut a channel's loss below this fraction keeps the Jacobian (chord step)
 COARSE_SPP = 1      # samples per pixel of the scale search and the coarse levels
 MODELS = ("dvr_emission_absorption",)
@@ -145,6 +148,9 @@ class TFRun:
     def _jacobian(self, u, w, P, spans):
         """Kaufman's Jacobian per channel [pixels, m]: d r / d u at the optimal emission, projected."""
         tau, em = P @ u, P @ w
+        # the primal at this point first: bridge's Wavefront keeps its radiance, and every JVP at
+        # the same point then marches only its derivative pass (measured 0.7 s against 1.25 s cold)
+        self.renderer.render(self._values(tau, em), self.seed)
         cols = []
         for j in range(P.shape[1]):
             tangent = {self.em_key: np.zeros_like(em, np.float32)}
@@ -184,31 +190,34 @@ class TFRun:
         full = self.renderer
         start = full.render(self._values(tau0, em0), self.seed) - self.target   # the start's loss, recorded
         self._record(float(np.mean(start ** 2)))
-        self.renderer = SceneRenderer(full.scene, full.keys, full.sensors, full.integrator, COARSE_SPP)
+        spp = full.spp or full.sensors[0].sampler().sample_count()
+        coarse = SceneRenderer(full.scene, full.keys, full.sensors, full.integrator, COARSE_SPP) \
+            if spp > COARSE_SPP else full
+        self.renderer = coarse
+        # (points, renderer, final): the last level again at the full spp, unless that is COARSE_SPP
+        stages = [(subset, coarse, False) for subset in levels] + [(levels[-1], full, True)]
+        if coarse is full:
+            stages = stages[:-2] + stages[-1:]
         try:
             P = prolongation(self.x, levels[0])
             u, w, state = self._scale_search(tau0[levels[0]], em0[levels[0]], P)
-            for li, subset in enumerate(levels):
+            for li, (subset, self.renderer, final) in enumerate(stages):
                 self.level_index = li
                 self.levels.append(len(subset))
-                last = li == len(levels) - 1
-                if last:
-                    full.renders += self.renderer.renders
-                    self.renderer = full
                 if li:
                     P_new = prolongation(self.x, subset)
                     u, w = (P @ u)[subset], (P @ w)[subset]
                     P = P_new
                     state = self._evaluate(u, w, P)
                     self._record(sum(s[3] for s in state))
-                u, w = self._lm(u, w, P, state, max_steps if last else min(max_steps, COARSE_STEPS),
-                                RTOL if last else COARSE_RTOL, bar)
+                u, w = self._lm(u, w, P, state, max_steps if final else min(max_steps, COARSE_STEPS),
+                                RTOL if final else COARSE_RTOL, bar)
                 if self._out_of_time():
                     break
         finally:
-            if self.renderer is not full:
-                full.renders += self.renderer.renders
-                self.renderer = full
+            if coarse is not full:
+                full.renders += coarse.renders
+            self.renderer = full
             if bar:
                 bar.close()
         self.level_index = len(self.levels) - 1
@@ -238,7 +247,8 @@ class TFRun:
         """Levenberg-Marquardt on each channel's tau (emission eliminated), the channels in lockstep."""
         m = P.shape[1]
         lam = np.full(3, 1e-3)
-        done = [s[3] < FLOOR for s in state]
+        floor = FLOOR * float(np.mean(self.target ** 2)) / 3
+        done = [s[3] < floor for s in state]
         J, stale = None, False
         for _ in range(int(steps)):
             if all(done) or self._out_of_time():
@@ -266,7 +276,7 @@ class TFRun:
                     u[:, c], w[:, c], state[c] = trial[:, c], new[c][0], new[c]
                     lam[c] = max(lam[c] / 3, 1e-9)
                     moved, fast = True, fast and new[c][3] < CHORD * old
-                    done[c] = (old - new[c][3]) / old < rtol or new[c][3] < FLOOR
+                    done[c] = (old - new[c][3]) / old < rtol or new[c][3] < floor
                 else:
                     lam[c] *= 5
                     refused = True
