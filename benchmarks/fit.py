@@ -1,40 +1,50 @@
-"""Inverse-rendering benchmark: ``python -m benchmarks.fit``.
+"""Inverse-rendering benchmark: ``python -m benchmarks.fit [--problems NAME ...]``.
 
-1. Transfer-function recovery (neghip CT, dvr_emission_absorption, Levenberg-Marquardt):
-   targets rendered with a known TF, fit from a different one; max relative error of
-   the control values (target 1%) and image PSNR (target >= 45 dB).
-2. Extinction grid of the smoke (downsampled to 32^3) from 8 orbit views under
-   dvr_emission_absorption, dvr_single_scatter (LBFGS) and dvr_multiple_mc (Adam):
-   held-out-view PSNR, relative volume error, wall time.
-3. Albedo grid under multiple scattering (dvr_multiple_mc, Adam).
-4. The tutorial approach (Mitsuba's prbvolpath + mi.ad.Adam, coarse to fine) on the
-   multiple-scattering extinction problem with the same time budget; both fitted grids
-   are scored by Mitsuba's volpath on the held-out view.
+Problems (``--problems``, default all; each row names the problem it came from):
 
-Wall times include JAX tracing and Dr.Jit kernel compilation of the first step
-(``first_step_s`` reports it separately). Writes benchmarks/results/fit.json and
-benchmarks/charts/fit.png.
+``tf``          Transfer-function recovery (neghip CT, dvr_emission_absorption, Levenberg-Marquardt):
+                targets rendered with a known TF, fit from a different one; max relative error of
+                the control values and image PSNR.
+``extinction``  The smoke's extinction grid (downsampled to 32^3) from 8 orbit views under
+                dvr_emission_absorption and dvr_single_scatter (L-BFGS), targets by the same model.
+``multiple``    The smoke's extinction under multiple scattering (albedo 0.9, sun + sky), targets
+                rendered by dvr_multiple_mc at TARGET_SPP (not by a fitting model):
+                - ``grid``: dvr_discrete_ordinates (S4 on a 16^3 solve grid) with L-BFGS, the
+                  solve held fixed between re-solves (``HeldSolve``);
+                - ``mc_cold``: MC + Adam as before (a flat start, lr 0.1, 4 spp) at the grid fit's
+                  wall time, and Mitsuba's tutorial (prbvolpath + mi.ad.Adam) at the same time;
+                - ``mc_warm``: the grid fit continued by MC + Adam (``integrators.mc_adjoint``'s
+                  decorrelated adjoint, a decaying learning rate), MC_TOTAL_S in all.
+``albedo``      An albedo grid under multiple scattering (known extinction), MC + Adam.
+
+Held-out scores. A deterministic model is scored at its targets' own spp and seed (the true
+volume scores exactly). A Monte Carlo problem is scored by dvr_multiple_mc rendering the
+held-out view of the fitted volume at SCORE_SPP against the held-out target at SCORE_SPP (another
+seed); ``noise_ceiling_db`` is the true volume scored the same way, what render noise alone
+leaves (the old 64-spp score against a 256-spp target capped every fit near 30 dB).
+
+Wall times include JAX tracing and Dr.Jit kernel compilation (``first_step_s`` reports the
+first step). Writes benchmarks/results/fit.json (rows of the problems not run are kept from
+the previous file, each row naming its commit) and benchmarks/charts/fit.png.
 """
 import argparse
+import json
 import pathlib
 import time
 
 import numpy as np
 
-from benchmarks.common import save_chart, subplots, write_results
+from benchmarks.common import HERE, save_chart, subplots, write_results
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
+PROBLEMS = ("tf", "extinction", "multiple", "albedo")
 SIZE = 32          # image width = height
 VIEWS = 8
 SMOKE_TAU = 40.0   # peak extinction per unit length of the smoke in a 0.5 x 1 x 0.5 box
 TF_STEPS = 12      # Levenberg-Marquardt steps of the TF recovery
-TUTORIAL_LR = 0.02 # the tutorial's Adam learning rate (grid values in [0, 1], medium scale SMOKE_TAU)
-MC_LR = 0.1        # Adam learning rate on log(sigma_t) (MC extinction fit)
-ALBEDO_LR = 0.1    # Adam learning rate on logit(albedo)
-ALBEDO_C2F = [8, 16]  # coarse-to-fine resolutions of the albedo fit
 NOISE = 1e-3       # per-pixel image noise for the predicted TF identifiability
-BUDGET_S = {"dvr_emission_absorption": 45, "dvr_single_scatter": 60, "dvr_multiple_mc": 60}
+BUDGET_S = {"dvr_emission_absorption": 45, "dvr_single_scatter": 60}
 
 
 def smoke_volume(om):
@@ -105,8 +115,9 @@ def identifiability(om, mi, scene, sensors, keys):
             "max_column_norm": float(norms.max())}
 
 
-def smoke_scene(om, mi, vol, model, sigma_t=None, albedo=0.8, emission=0.0, scale=1.0):
+def smoke_scene(om, mi, vol, model, sigma_t=None, albedo=0.8, emission=0.0, scale=1.0, integrator_params=None):
     ip = {"max_depth": -1} if model in ("dvr_multiple_mc", "volpath", "prbvolpath") else {}
+    ip.update(integrator_params or {})
     sd = om.scene_for_volume(vol, model=model, width=SIZE, height=SIZE, spp=4, integrator_params=ip)
     med = sd["volume_box"]["interior"]
     # a grid of any resolution spans the smoke's bbox
@@ -124,166 +135,109 @@ def smoke_scene(om, mi, vol, model, sigma_t=None, albedo=0.8, emission=0.0, scal
     return mi.load_dict(sd)
 
 
-def smoke_extinction(om, mi, vol, model, optimiser, spp, targets, held_target, budget, target_model=None):
+def smoke_extinction(om, mi, vol, model, targets, held_target, budget):
+    """The deterministic rows: L-BFGS, coarse to fine, targets by the same model at 1 spp."""
     from optical_models.fitting import fit as F
-    sensors, held = views(om, vol, spp)
+    sensors, held = views(om, vol, 1)
     init = np.full(vol.data.shape, 0.1 * SMOKE_TAU, np.float32)
-    scene = smoke_scene(om, mi, vol, model, sigma_t=init, emission=0.5 if model != "dvr_multiple_mc" else 0.0)
-    # the dvr medium's majorant grid (medium.py), which only the Monte Carlo model reads, keeps its
-    # first resolution: dvr_multiple_mc renders the coarse levels upsampled to 32^3 in JAX
-    mc = model == "dvr_multiple_mc"
+    scene = smoke_scene(om, mi, vol, model, sigma_t=init, emission=0.5)
     t = time.perf_counter()
-    # deterministic models are scored at the targets' own spp and seed (same pixel positions)
-    r = F.fit(scene, list(targets), sensors, params={"sigma_t": None}, optimiser=optimiser,
-              coarse_to_fine=[8, 16], render_full_grid=mc, max_steps=400, spp=spp, learning_rate=MC_LR, time_budget_s=budget,
-              held_out=(held, held_target), progress=False, eval_spp=64 if optimiser == "adam" else None)
+    # scored at the targets' own spp and seed (same pixel positions): the true volume scores exactly
+    r = F.fit(scene, list(targets), sensors, params={"sigma_t": None}, optimiser="lbfgs",
+              coarse_to_fine=[8, 16], max_steps=400, spp=1, time_budget_s=budget,
+              held_out=(held, held_target), progress=False)
     wall = time.perf_counter() - t
     (key,) = r.values
     return {"problem": "smoke extinction 32^3, %d views %dx%d" % (VIEWS, SIZE, SIZE), "model": model,
-            "method": "optimistix %s, coarse-to-fine 8-16-32%s" % (
-                optimiser, " (rendered upsampled to 32^3), lr %g, spp %d" % (MC_LR, spp) if mc else ""),
-            "held_out_psnr_db": r.held_out["psnr_db"], "train_psnr_db": r.train_psnr,
-            "rel_volume_error": rel_err(r.values[key][..., 0], vol.data), "wall_s": wall,
-            "first_step_s": r.timings["first_step_s"], "steps": r.timings["steps"],
-            "renders": r.timings["renders"], "loss_initial": r.initial_loss, "loss_final": r.final_loss,
-            "_grid": r.values[key][..., 0]}
-
-
-def tutorial_baseline(om, mi, dr, vol, targets, budget, spp):
-    """Mitsuba's volume-optimisation tutorial as written: prbvolpath, a heterogeneous medium with
-    ``scale`` = SMOKE_TAU over a grid in [0, 1] starting at 0.1 (our start), mi.ad.Adam(lr=0.02),
-    values clipped to [1e-6, 1], upsampling 8 -> 16 -> 32 at 1/3 and 2/3 of the time budget; the
-    same 8 views, spp and target images as our fit."""
-    sensors, _ = views(om, vol, spp)
-    scene = smoke_scene(om, mi, vol, "prbvolpath", sigma_t=np.full((8, 8, 8), 0.1, np.float32), scale=SMOKE_TAU)
-    params = mi.traverse(scene)
-    key = "volume_box.interior_medium.sigma_t.data"
-    opt = mi.ad.Adam(lr=TUTORIAL_LR)
-    opt[key] = params[key]
-    params.update(opt)
-    t0, it, res = time.perf_counter(), 0, 8
-    levels = [(budget / 3, 16), (2 * budget / 3, 32)]
-    while time.perf_counter() - t0 < budget:
-        if levels and time.perf_counter() - t0 > levels[0][0]:
-            res = levels.pop(0)[1]
-            opt[key] = dr.resample(opt[key], (res, res, res, 1))
-            params.update(opt)
-        loss = 0
-        for i, s in enumerate(sensors):
-            img = mi.render(scene, params, sensor=s, spp=spp, seed=it * VIEWS + i)
-            loss = loss + dr.mean(dr.square(img - mi.TensorXf(targets[i])), axis=None)
-        dr.backward(loss / len(sensors))
-        opt.step()
-        opt[key] = dr.clip(opt[key], 1e-6, 1.0)
-        params.update(opt)
-        it += 1
-    wall = time.perf_counter() - t0
-    grid = np.array(params[key])[..., 0] * SMOKE_TAU
-    if grid.shape != vol.data.shape:
-        grid = np.array(dr.resample(mi.TensorXf(grid[..., None]), vol.data.shape + (1,)))[..., 0]
-    return grid, wall, it
-
-
-def score_with_volpath(om, mi, vol, grid, held_target):
-    from optical_models.fitting import views as V
-    from optical_models.io.metrics import psnr
-    _, held = views(om, vol, 256)
-    scene = smoke_scene(om, mi, vol, "volpath", sigma_t=grid)
-    return psnr(V.render_views(scene, [held], spp=256)[0], held_target)
-
-
-def albedo_grid(om, mi, vol, budget):
-    from optical_models.fitting import fit as F
-    from optical_models.fitting import views as V
-    zz, yy, xx = np.meshgrid(*(np.linspace(0, 1, n) for n in vol.data.shape), indexing="ij")
-    true = (0.35 + 0.6 * yy).astype(np.float32)            # albedo rising with height
-    sensors, held = views(om, vol, 16)
-    ref = smoke_scene(om, mi, vol, "dvr_multiple_mc", albedo=true)
-    targets = V.render_views(ref, sensors, spp=256)
-    held_target = V.render_views(ref, [held], spp=256)[0]
-    scene = smoke_scene(om, mi, vol, "dvr_multiple_mc", albedo=np.full_like(true, 0.5))
-    t = time.perf_counter()
-    # coarse levels are rendered upsampled: the dvr medium needs all its grids at one resolution
-    r = F.fit(scene, list(targets), sensors, params={"albedo": None}, optimiser="adam", max_steps=400, spp=8,
-              coarse_to_fine=ALBEDO_C2F, render_full_grid=True, learning_rate=ALBEDO_LR, time_budget_s=budget,
-              held_out=(held, held_target), progress=False, eval_spp=64)
-    (key,) = r.values
-    mask = vol.data > 0.05 * SMOKE_TAU                       # albedo is unobservable where tau ~ 0
-    return {"problem": "albedo grid 32^3 (known extinction), %d views" % VIEWS, "model": "dvr_multiple_mc",
-            "method": "optimistix adam, lr %g, coarse-to-fine 8-16-32 (rendered at 32^3)" % ALBEDO_LR,
-            "held_out_psnr_db": r.held_out["psnr_db"], "train_psnr_db": r.train_psnr,
-            "rel_volume_error": rel_err(r.values[key][..., 0][mask], true[mask]),
-            "wall_s": time.perf_counter() - t, "first_step_s": r.timings["first_step_s"],
-            "steps": r.timings["steps"], "renders": r.timings["renders"],
-            "loss_initial": r.initial_loss, "loss_final": r.final_loss}
+            "method": "optimistix lbfgs, coarse-to-fine 8-16-32", "targets": "%s, 1 spp" % model,
+            "held_out_psnr_db": r.held_out["psnr_db"], "noise_ceiling_db": None,
+            "noise_ceiling": "deterministic: the true volume reproduces the targets exactly",
+            "train_psnr_db": r.train_psnr, "rel_volume_error": rel_err(r.values[key][..., 0], vol.data),
+            "wall_s": wall, "first_step_s": r.timings["first_step_s"], "steps": r.timings["steps"],
+            "renders": r.timings["renders"], "loss_initial": r.initial_loss, "loss_final": r.final_loss}
 
 
 def main(argv=None):
-    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)   # --help, no options
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--problems", nargs="+", choices=PROBLEMS, default=list(PROBLEMS),
+                    help="which problems to run (rows of the others are kept from the previous results file)")
+    args = ap.parse_args(argv)
     import drjit as dr
     import mitsuba as mi
     import optical_models as om
     from optical_models.fitting import views as V
+    from optical_models.io.files import run_metadata
     om.use()
     t_all = time.perf_counter()
-    rows = [tf_recovery(om, mi)]
-    print(rows[-1], flush=True)
-    vol = smoke_volume(om)
-    sensors, held = views(om, vol, 256)
-    for model, optimiser, spp in (("dvr_emission_absorption", "lbfgs", 1), ("dvr_single_scatter", "lbfgs", 1),
-                                  ("dvr_multiple_mc", "adam", 4)):
-        if model == "dvr_multiple_mc":   # Mitsuba's volpath renders the targets both methods fit
-            ref = smoke_scene(om, mi, vol, "volpath")
-        else:
-            ref = smoke_scene(om, mi, vol, model, emission=0.5)
-        targets = V.render_views(ref, sensors, spp=256 if model == "dvr_multiple_mc" else spp)
-        held_target = V.render_views(ref, [held], spp=256 if model == "dvr_multiple_mc" else spp)[0]
-        row = smoke_extinction(om, mi, vol, model, optimiser, spp, targets, held_target, BUDGET_S[model])
-        grid = row.pop("_grid")
-        if model == "dvr_multiple_mc":
-            row["held_out_psnr_volpath_db"] = score_with_volpath(om, mi, vol, grid, held_target)
-            base, wall, iters = tutorial_baseline(om, mi, dr, vol, targets, row["wall_s"], spp)
-            rows.append(row)
-            print(rows[-1], flush=True)
-            rows.append({"problem": row["problem"], "model": "prbvolpath (heterogeneous)",
-                         "method": "tutorial: mi.ad.Adam, upsample 8-16-32", "steps": iters,
-                         "held_out_psnr_volpath_db": score_with_volpath(om, mi, vol, base, held_target),
-                         "rel_volume_error": rel_err(base, vol.data), "wall_s": wall})
-        else:
-            rows.append(row)
+    commit = run_metadata()["git_commit"]
+    rows = []
+
+    def add(name, new):
+        for r in new:
+            r.update(problem_set=name, git_commit=commit)
+        rows.extend(new)
+
+    if "tf" in args.problems:
+        add("tf", [tf_recovery(om, mi)])
         print(rows[-1], flush=True)
-    rows.append(albedo_grid(om, mi, vol, 60))
-    print(rows[-1], flush=True)
-    report(rows, time.perf_counter() - t_all)
+    vol = smoke_volume(om)
+    if "extinction" in args.problems:
+        sensors, held = views(om, vol, 1)
+        for model in ("dvr_emission_absorption", "dvr_single_scatter"):
+            ref = smoke_scene(om, mi, vol, model, emission=0.5)
+            targets = V.render_views(ref, sensors, spp=1)
+            held_target = V.render_views(ref, [held], spp=1)[0]
+            add("extinction", [smoke_extinction(om, mi, vol, model, targets, held_target, BUDGET_S[model])])
+            print(rows[-1], flush=True)
+            dr.flush_kernel_cache()
+    if "multiple" in args.problems:
+        from benchmarks.fit_ms import multiple_scattering
+        add("multiple", multiple_scattering(om, mi, dr, vol))
+    if "albedo" in args.problems:
+        from benchmarks.fit_ms import albedo_grid
+        add("albedo", albedo_grid(om, mi, vol))
+    report(rows, time.perf_counter() - t_all, args.problems)
 
 
-def report(rows, total_s):
-    print("\n%-46s %-28s %9s %9s %9s %8s" % ("problem", "model", "held dB", "vol err", "ctrl err", "wall s"))
+def report(rows, total_s, problems):
+    old = HERE / "results" / "fit.json"
+    kept = []
+    if old.exists() and set(problems) != set(PROBLEMS):
+        kept = [r for r in json.loads(old.read_text()).get("rows", []) if r.get("problem_set") not in (None, *problems)]
+    rows = sorted(kept + rows, key=lambda r: PROBLEMS.index(r.get("problem_set", "tf")))
+    print("\n%-46s %-28s %9s %9s %9s %9s %8s" % ("problem", "model", "held dB", "ceiling", "vol err", "ctrl err",
+                                                 "wall s"))
     for r in rows:
-        held = r.get("held_out_psnr_volpath_db", r.get("held_out_psnr_db"))
-        print("%-46s %-28s %9.2f %9s %9s %8.1f" % (
-            r["problem"][:46], r["model"][:28], held,
+        ceiling = r.get("noise_ceiling_db")
+        print("%-46s %-28s %9.2f %9s %9s %9s %8.1f" % (
+            r["problem"][:46], r["model"][:28], r["held_out_psnr_db"], "%.2f" % ceiling if ceiling else "exact",
             "%.3f" % r["rel_volume_error"] if "rel_volume_error" in r else "-",
             "%.4f" % r["max_rel_control_error"] if "max_rel_control_error" in r else "-", r["wall_s"]))
-    write_results("fit", {"note": "wall times include JAX tracing and Dr.Jit compilation of the first step "
-                                  "(first_step_s); 2 shared CPU cores, llvm_ad_rgb",
-                          "total_s": total_s, "rows": rows})
+    write_results("fit", {"note": "wall times include JAX tracing and Dr.Jit compilation (first_step_s); 2 shared "
+                                  "CPU cores, llvm_ad_rgb; each row names the commit and problem set it ran at",
+                          "problems_run": list(problems), "total_s": total_s, "rows": rows})
     chart(rows)
 
 
 def chart(rows):
-    labels = ["%s\n%s" % (r["problem"].split(",")[0][:24], r["model"][:24]) for r in rows]
-    held = [r.get("held_out_psnr_volpath_db", r.get("held_out_psnr_db", 0)) for r in rows]
+    labels = ["%s\n%s" % (r["problem"].split(",")[0][:30], r["model"][:30]) for r in rows]
+    held = [r["held_out_psnr_db"] for r in rows]
+    ceiling = [r.get("noise_ceiling_db") or np.nan for r in rows]
     wall = [r["wall_s"] for r in rows]
-    fig, (a, b) = subplots(1, 2, figsize=(13, 4.5))
-    a.barh(labels, held, color="tab:blue")
+    fig, (a, b) = subplots(1, 2, figsize=(13, 5.5))
+    y = np.arange(len(rows))
+    a.barh(y, np.minimum(held, 60), color="tab:blue", label="held-out PSNR (capped at 60)")
+    a.plot(ceiling, y, "k|", markersize=14, label="noise ceiling (true volume)")
+    a.axvline(30, color="gray", lw=0.8, ls="--")
+    a.set_yticks(y, labels)
     a.set_xlabel("held-out view PSNR (dB)")
-    b.barh(labels, wall, color="tab:orange")
+    a.legend(fontsize=7, loc="lower right")
+    b.barh(y, wall, color="tab:orange")
+    b.set_yticks(y, [])
     b.set_xlabel("wall time (s)")
     for ax in (a, b):
         ax.invert_yaxis()
         ax.tick_params(axis="y", labelsize=7)
-    b.set_yticklabels([])
     fig.suptitle("optical-models fit: inverse rendering with optimistix")
     fig.tight_layout()
     save_chart(fig, "fit")

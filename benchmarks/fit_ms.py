@@ -1,0 +1,282 @@
+"""The Monte Carlo problems of ``benchmarks.fit`` (``--problems multiple albedo``): the smoke under
+multiple scattering, targets by dvr_multiple_mc; the held-out score and its noise ceiling, the
+emission-absorption bootstrap, the grid-solver fit with its solve held between rounds, MC + Adam
+(cold, as before, and warm with the decorrelated adjoint of ``integrators.mc_adjoint``), and
+Mitsuba's tutorial. See ``benchmarks.fit``'s docstring for the rows.
+"""
+import time
+
+import numpy as np
+
+from benchmarks.fit import SIZE, SMOKE_TAU, VIEWS, rel_err, smoke_scene, views
+
+ALBEDO_MS = 0.9    # the smoke's albedo under multiple scattering (sun + sky: scene_for_volume's light)
+TARGET_SPP = 1024  # training targets (dvr_multiple_mc)
+SCORE_SPP = 4096   # held-out target and every held-out score (noise ceiling ~45 dB at 32^2)
+TARGET_SEED, HELD_SEED, SCORE_SEED = 10 ** 6, 2 * 10 ** 6, 3 * 10 ** 6
+GRID_MODEL = "dvr_discrete_ordinates"
+GRID_PARAMS = {"order": 4, "resolution": 16, "gather": "trilinear"}  # deterministic lookups for L-BFGS
+BOOT_S = 60        # the emission-absorption bootstrap (tau + emission grids, L-BFGS)
+GRID_LEVELS = (16,)  # L-BFGS rounds at these resolutions first, then at 32^3 (the march's cost ~ resolution)
+TAU_CAP = 4 * SMOKE_TAU  # a prior bound on the grid fit's extinction (opaque voxels are unconstrained)
+ROUND_STEPS = 15   # L-BFGS steps between re-solves
+GRID_SPP = 1       # the grid model's spp (fixed seed: a deterministic loss)
+TOTAL_S = 300      # every fit of the multiple-scattering problem, bootstrap included (the issue's 5 minutes)
+TUTORIAL_LR = 0.02 # the tutorial's Adam learning rate (grid values in [0, 1], medium scale SMOKE_TAU)
+MC_LR = 0.1        # MC + Adam as before: learning rate on log(sigma_t), 4 spp
+REFINE = {"learning_rate": 0.03, "end": 0.003, "decay": 0.98, "spp": 8, "majorant_margin": 0.5}
+ALBEDO = {"learning_rate": 0.1, "end": 0.01, "decay": 0.99, "spp": 8, "seconds": 300, "c2f": [8, 16]}
+
+
+class MCProblem:
+    """Targets of the smoke under multiple scattering by dvr_multiple_mc, the held-out score and
+    its noise ceiling (the true volume scored the same way)."""
+
+    def __init__(self, om, mi, vol, albedo):
+        from optical_models.fitting import views as V
+        self.om, self.mi, self.vol, self.albedo = om, mi, vol, albedo
+        self.sensors, self.held = views(om, vol, 4)
+        ref = smoke_scene(om, mi, vol, "dvr_multiple_mc", albedo=albedo)
+        t = time.perf_counter()
+        self.targets = V.render_views(ref, self.sensors, spp=TARGET_SPP, seed=TARGET_SEED)
+        self.held_target = V.render_views(ref, [self.held], spp=SCORE_SPP, seed=HELD_SEED)[0]
+        self.target_s = time.perf_counter() - t
+        self.ceiling = self.score(sigma_t=vol.data, albedo=albedo)
+
+    def score(self, sigma_t, albedo):
+        """PSNR of the held-out view of (sigma_t, albedo) by dvr_multiple_mc at SCORE_SPP."""
+        import drjit as dr
+        from optical_models.fitting import views as V
+        from optical_models.io.metrics import psnr
+        scene = smoke_scene(self.om, self.mi, self.vol, "dvr_multiple_mc", sigma_t=sigma_t, albedo=albedo)
+        image = V.render_views(scene, [self.held], spp=SCORE_SPP, seed=SCORE_SEED)[0]
+        dr.flush_kernel_cache()
+        dr.flush_malloc_cache()
+        return psnr(image, self.held_target)
+
+    def row(self, problem, model, method, sigma_t, albedo, wall, truth, mask=None, fit=None, **extra):
+        fitted = sigma_t if truth is self.vol.data else albedo
+        m = np.ones(np.shape(truth), bool) if mask is None else mask
+        out = {"problem": problem, "model": model, "method": method,
+               "targets": "dvr_multiple_mc, %d spp (held-out view %d spp)" % (TARGET_SPP, SCORE_SPP),
+               "held_out_psnr_db": self.score(sigma_t, albedo), "noise_ceiling_db": self.ceiling,
+               "score": "dvr_multiple_mc at %d spp vs the held-out target" % SCORE_SPP,
+               "rel_volume_error": rel_err(np.asarray(fitted)[m], np.asarray(truth)[m]), "wall_s": wall}
+        if fit is not None:
+            out.update(train_psnr_db=fit.train_psnr, first_step_s=fit.timings["first_step_s"],
+                       steps=fit.timings["steps"], renders=fit.timings["renders"],
+                       loss_initial=fit.initial_loss, loss_final=fit.final_loss)
+        out.update(extra)
+        print(out, flush=True)
+        return out
+
+
+class HeldSolve:
+    """A grid solver whose multiply scattered radiance L_ms is held fixed between ``resolve`` calls.
+
+    The exact adjoint of the S_N solve (``integrators.grid_solvers``, dr.wrap op by op) cost
+    ~100 s per L-BFGS step on the shared machine (3 steps in 353 s at load ~10). Held, a render
+    reuses the last solve and its gradient drops the solve's own derivative, keeping the
+    attenuation, S_1 and the local a·tau of S_ms = a·tau·L_ms: L-BFGS then costs
+    dvr_single_scatter's renders, and re-solving between rounds is the fixed-source iteration of
+    cloud tomography (Levis et al. 2015), whose fixed point is the exact model's fit.
+    (Instance attributes only: ``grid_solvers`` has no public switch for this.)
+    """
+
+    def __init__(self, integrator):
+        self.integrator, self._solve, self.held, self.solves = integrator, integrator.solve_scene, False, 0
+        integrator.solve_scene = self._solve_scene
+        integrator.attached_radiance = lambda scene: None
+
+    def _solve_scene(self, scene):
+        if self.held:
+            return self.integrator.radiance, self.integrator._geometry[2]
+        return self._solve(scene)
+
+    def resolve(self, scene):
+        """Solve at the scene's current parameter values, then hold."""
+        self.held = False
+        self._solve(scene)
+        self.solves += 1
+        self.held = True
+
+
+def set_sigma_t(mi, scene, grid):
+    from optical_models.fitting import fit as F
+    params = mi.traverse(scene)
+    (key,) = F.resolve_keys(params, ["sigma_t"])
+    params[key] = mi.TensorXf(np.ascontiguousarray(grid[..., None], np.float32))
+    params.update()
+
+
+def grid_fit(P, start, budget):
+    """L-BFGS on the grid solver's model from ``start``, in rounds of ROUND_STEPS between re-solves."""
+    from optical_models.fitting import fit as F
+    om, mi, vol = P.om, P.mi, P.vol
+    grid = np.minimum(start, TAU_CAP)
+    scene = smoke_scene(om, mi, vol, GRID_MODEL, sigma_t=grid, albedo=P.albedo, integrator_params=GRID_PARAMS)
+    integrator = scene.integrator()
+    held = HeldSolve(integrator)
+    t0, rounds, steps = time.perf_counter(), [], 0
+    levels = list(GRID_LEVELS)
+    while time.perf_counter() - t0 < budget:
+        n = levels.pop(0) if levels else vol.data.shape[0]
+        shape = tuple(max(2, int(round(n * s / vol.data.shape[0]))) for s in vol.data.shape)
+        grid = np.maximum(F.resample(grid[..., None], shape + (1,))[..., 0], 0)
+        set_sigma_t(mi, scene, grid)
+        held.resolve(scene)
+        left = budget - (time.perf_counter() - t0)
+        r = F.fit(scene, list(P.targets), P.sensors, params={"sigma_t": grid}, model=integrator,
+                  optimiser="lbfgs", max_steps=ROUND_STEPS, spp=GRID_SPP, time_budget_s=max(left, 1),
+                  progress=False)
+        # opaque voxels have no gradient: L-BFGS may push them anywhere; the solve needs finite ones
+        grid = np.minimum(r.values[next(iter(r.values))][..., 0], TAU_CAP)
+        steps += r.timings["steps"]
+        rounds.append({"resolution": list(shape), "steps": r.timings["steps"], "loss": r.final_loss,
+                       "train_psnr_db": r.train_psnr, "t_s": time.perf_counter() - t0})
+        print("grid fit round", rounds[-1], flush=True)
+    grid = np.maximum(F.resample(grid[..., None], vol.data.shape + (1,))[..., 0], 0)
+    return grid, time.perf_counter() - t0, rounds, steps, held.solves
+
+
+def grid_own_score(P, grid):
+    """The held-out view of ``grid`` rendered by the grid model itself (at 16 spp)."""
+    import drjit as dr
+    from optical_models.fitting import views as V
+    from optical_models.io.metrics import psnr
+    scene = smoke_scene(P.om, P.mi, P.vol, GRID_MODEL, sigma_t=grid, albedo=P.albedo, integrator_params=GRID_PARAMS)
+    image = V.render_views(scene, [P.held], spp=16, seed=SCORE_SEED)[0]
+    dr.flush_kernel_cache()
+    return psnr(image, P.held_target)
+
+
+def decaying(cfg):
+    import optax
+    return optax.exponential_decay(cfg["learning_rate"], 1, cfg["decay"], end_value=cfg["end"])
+
+
+def mc_adam(P, key, start, budget, cfg, coarse_to_fine=None, sigma_t=None):
+    """MC + Adam with the decorrelated adjoint (``integrators.mc_adjoint``) and a decaying rate."""
+    from integrators.mc_adjoint import decorrelated
+    from optical_models.fitting import fit as F
+    fitted_albedo = key == "albedo"
+    scene = smoke_scene(P.om, P.mi, P.vol, "dvr_multiple_mc", sigma_t=sigma_t if fitted_albedo else start,
+                        albedo=start if fitted_albedo else P.albedo)
+    model = decorrelated(max_depth=-1, majorant_margin=cfg.get("majorant_margin", 0.05))
+    t = time.perf_counter()
+    r = F.fit(scene, list(P.targets), P.sensors, params={key: None}, model=model, optimiser="adam",
+              max_steps=100000, spp=cfg["spp"], learning_rate=decaying(cfg), time_budget_s=budget,
+              coarse_to_fine=coarse_to_fine, render_full_grid=bool(coarse_to_fine), progress=False,
+              seed=7, eval_spp=16)
+    return r.values[next(iter(r.values))][..., 0], time.perf_counter() - t, r
+
+
+def mc_cold(P, budget):
+    """MC + Adam as in the previous benchmark: flat start, lr 0.1 on log(sigma_t), 4 spp, coarse to fine."""
+    from optical_models.fitting import fit as F
+    init = np.full(P.vol.data.shape, 0.1 * SMOKE_TAU, np.float32)
+    scene = smoke_scene(P.om, P.mi, P.vol, "dvr_multiple_mc", sigma_t=init, albedo=P.albedo)
+    t = time.perf_counter()
+    r = F.fit(scene, list(P.targets), P.sensors, params={"sigma_t": None}, optimiser="adam",
+              coarse_to_fine=[8, 16], render_full_grid=True, max_steps=100000, spp=4, learning_rate=MC_LR,
+              time_budget_s=budget, progress=False, eval_spp=16)
+    return r.values[next(iter(r.values))][..., 0], time.perf_counter() - t, r
+
+
+def bootstrap(P, budget):
+    """Nimier-David et al. 2022's start for dense media: an emissive, non-scattering fit
+    (dvr_emission_absorption, L-BFGS on the tau and emission grids, coarse to fine), whose
+    emission absorbs the scattered light; its tau starts the scattering fits."""
+    from optical_models.fitting import fit as F
+    init = np.full(P.vol.data.shape, 0.1 * SMOKE_TAU, np.float32)
+    scene = smoke_scene(P.om, P.mi, P.vol, "dvr_emission_absorption", sigma_t=init,
+                        emission=P.om.Volume(np.full_like(init, 0.5), spacing=P.vol.spacing,
+                                             origin=P.vol.origin).to_mitsuba())
+    t = time.perf_counter()
+    r = F.fit(scene, list(P.targets), P.sensors, params={"sigma_t": None, "emission": None}, optimiser="lbfgs",
+              coarse_to_fine=[8, 16], max_steps=400, spp=1, time_budget_s=budget, progress=False)
+    key = next(k for k in r.values if k.endswith("sigma_t.data"))
+    return np.minimum(r.values[key][..., 0], TAU_CAP), time.perf_counter() - t, r
+
+
+def multiple_scattering(om, mi, dr, vol):
+    P = MCProblem(om, mi, vol, ALBEDO_MS)
+    problem = "smoke extinction 32^3 under multiple scattering (albedo %g, sun + sky), %d views %dx%d" % (
+        ALBEDO_MS, VIEWS, SIZE, SIZE)
+    boot, bwall, r = bootstrap(P, BOOT_S)
+    rows = [P.row(problem, "dvr_emission_absorption (tau + emission)", "bootstrap: optimistix lbfgs on the tau and "
+                  "emission grids, coarse-to-fine 8-16-32, 1 spp; scored as extinction at albedo %g" % ALBEDO_MS,
+                  boot, P.albedo, bwall, vol.data, fit=r, target_s=P.target_s)]
+    grid, gwall, rounds, steps, solves = grid_fit(P, boot, TOTAL_S - bwall)
+    rows.append(P.row(problem, "%s S%d" % (GRID_MODEL, GRID_PARAMS["order"]),
+                      "the bootstrap above, then optimistix lbfgs in rounds of %d steps with the %d^3 S4 solve held "
+                      "between rounds (%d solves), %s then 32^3, %d spp" % (
+                          ROUND_STEPS, GRID_PARAMS["resolution"], solves,
+                          "-".join("%d^3" % n for n in GRID_LEVELS), GRID_SPP),
+                      grid, P.albedo, bwall + gwall, vol.data, steps=steps, rounds=rounds, grid_stage_s=gwall,
+                      held_out_psnr_own_model_db=grid_own_score(P, grid)))
+    warm, mwall, r = mc_adam(P, "sigma_t", boot, TOTAL_S - bwall, REFINE)
+    rows.append(P.row(problem, "dvr_multiple_mc (warm start)",
+                      "the bootstrap above, then optimistix adam on log(sigma_t): decorrelated adjoint "
+                      "(mc_adjoint), lr %g decaying x%g per step to %g, %d spp, majorant margin %g"
+                      % (REFINE["learning_rate"], REFINE["decay"], REFINE["end"], REFINE["spp"],
+                         REFINE["majorant_margin"]), warm, P.albedo, bwall + mwall, vol.data, fit=r, mc_stage_s=mwall))
+    cold, cwall, r = mc_cold(P, TOTAL_S)
+    rows.append(P.row(problem, "dvr_multiple_mc (as before)", "optimistix adam, lr %g, 4 spp, flat start, "
+                      "coarse-to-fine 8-16-32" % MC_LR, cold, P.albedo, cwall, vol.data, fit=r))
+    base, twall, iters = tutorial_baseline(om, mi, dr, P, TOTAL_S, 4)
+    rows.append(P.row(problem, "prbvolpath (heterogeneous)", "Mitsuba tutorial: mi.ad.Adam lr %g, upsample "
+                      "8-16-32" % TUTORIAL_LR, base, P.albedo, twall, vol.data, steps=iters))
+    return rows
+
+
+def tutorial_baseline(om, mi, dr, P, budget, spp):
+    """Mitsuba's volume-optimisation tutorial as written: prbvolpath, a heterogeneous medium with
+    ``scale`` = SMOKE_TAU over a grid in [0, 1] starting at 0.1 (our start), mi.ad.Adam(lr=0.02),
+    values clipped to [1e-6, 1], upsampling 8 -> 16 -> 32 at 1/3 and 2/3 of the time budget; the
+    same 8 views and target images as our fits."""
+    vol, sensors, targets = P.vol, P.sensors, P.targets
+    scene = smoke_scene(om, mi, vol, "prbvolpath", sigma_t=np.full((8, 8, 8), 0.1, np.float32),
+                        albedo=P.albedo, scale=SMOKE_TAU)
+    params = mi.traverse(scene)
+    key = "volume_box.interior_medium.sigma_t.data"
+    opt = mi.ad.Adam(lr=TUTORIAL_LR)
+    opt[key] = params[key]
+    params.update(opt)
+    t0, it, res = time.perf_counter(), 0, 8
+    levels = [(budget / 3, 16), (2 * budget / 3, 32)]
+    while time.perf_counter() - t0 < budget:
+        if levels and time.perf_counter() - t0 > levels[0][0]:
+            res = levels.pop(0)[1]
+            opt[key] = dr.resample(opt[key], (res, res, res, 1))
+            params.update(opt)
+        loss = 0
+        for i, s in enumerate(sensors):
+            img = mi.render(scene, params, sensor=s, spp=spp, seed=it * VIEWS + i)
+            loss = loss + dr.mean(dr.square(img - mi.TensorXf(targets[i])), axis=None)
+        dr.backward(loss / len(sensors))
+        opt.step()
+        opt[key] = dr.clip(opt[key], 1e-6, 1.0)
+        params.update(opt)
+        it += 1
+    wall = time.perf_counter() - t0
+    grid = np.array(params[key])[..., 0] * SMOKE_TAU
+    if grid.shape != vol.data.shape:
+        grid = np.array(dr.resample(mi.TensorXf(grid[..., None]), vol.data.shape + (1,)))[..., 0]
+    return grid, wall, it
+
+
+def albedo_grid(om, mi, vol):
+    zz, yy, xx = np.meshgrid(*(np.linspace(0, 1, n) for n in vol.data.shape), indexing="ij")
+    true = (0.35 + 0.6 * yy).astype(np.float32)            # albedo rising with height
+    P = MCProblem(om, mi, vol, true)
+    grid, wall, r = mc_adam(P, "albedo", np.full_like(true, 0.5), ALBEDO["seconds"], ALBEDO,
+                            coarse_to_fine=ALBEDO["c2f"], sigma_t=vol.data)
+    mask = vol.data > 0.05 * SMOKE_TAU                       # albedo is unobservable where tau ~ 0
+    return [P.row("albedo grid 32^3 (known extinction), %d views" % VIEWS, "dvr_multiple_mc",
+                  "optimistix adam on logit(albedo), decorrelated adjoint (mc_adjoint), lr %g decaying x%g per "
+                  "step to %g, %d spp, coarse-to-fine 8-16-32 (rendered at 32^3)"
+                  % (ALBEDO["learning_rate"], ALBEDO["decay"], ALBEDO["end"], ALBEDO["spp"]),
+                  vol.data, grid, wall, true, mask=mask, fit=r, target_s=P.target_s)]
+
+
