@@ -22,6 +22,12 @@ Levenberg-Marquardt with normal-equations CG) all work on the same function.
 For a few unknowns ``jax_function(dense=True)`` renders the whole Jacobian
 (one forward-mode render per unknown) at each linearisation instead.
 
+One wavefront (``optical_models.fitting.wavefront``): for the deterministic ray
+marchers the rays of all N views are marched in one launch (traced once, not N
+times) and the primal radiance of each ray at x is kept, so that every J v and
+J^T w at the same x (CG's iterations, a dense Jacobian's columns) marches only its
+derivative pass; the images are the per-view renders' own.
+
 Seeds: a stochastic render uses a fresh seed on each primal evaluation when
 ``fresh_seeds`` is set (decorrelated Monte Carlo steps); the seed travels as a
 residual so that the derivative of an evaluation replays exactly its paths.
@@ -121,9 +127,13 @@ class SceneRenderer(ImageMap):
                  integrators, every differentiable model of this project).
     spp:         samples per pixel (default: each sensor's sampler).
     fresh_seeds: draw a new seed for every primal evaluation (Monte Carlo fits).
+    wavefront:   march all views in one launch where ``Wavefront.supports`` it (the class
+                 attribute ``WAVEFRONT`` is the default; False: one render call per view).
     """
+    WAVEFRONT = True
 
-    def __init__(self, scene, keys, sensors=None, integrator=None, spp=None, fresh_seeds=False, seed=0):
+    def __init__(self, scene, keys, sensors=None, integrator=None, spp=None, fresh_seeds=False, seed=0,
+                 wavefront=None):
         import mitsuba as mi
         self.scene = scene
         self.integrator = integrator or scene.integrator()
@@ -139,6 +149,9 @@ class SceneRenderer(ImageMap):
         channels = self._channels()
         self.image_shape = (len(self.sensors),) + shapes[0] + (channels,)
         self.renders = 0
+        from optical_models.fitting.wavefront import Wavefront
+        use = self.WAVEFRONT if wavefront is None else wavefront
+        self.wavefront = Wavefront(self) if use and Wavefront.supports(self) else None
 
     def _channels(self):
         import mitsuba as mi
@@ -167,17 +180,21 @@ class SceneRenderer(ImageMap):
     def render(self, values, seed):
         """R(x): images [N, h, w, C] float32."""
         import drjit as dr
+        if self.wavefront:
+            return self.wavefront.render(values, seed)
         self.set(values)
+        self.renders += len(self.sensors)
         out = np.empty(self.image_shape, np.float32)
         with dr.suspend_grad():
             for i, sensor in enumerate(self.sensors):
                 out[i] = np.asarray(self.integrator.render(self.scene, sensor, seed=int(seed) + i,
                                                            spp=self.spp)).reshape(out.shape[1:])
-        self.renders += len(self.sensors)
         return out
 
     def jvp(self, values, seed, tangents):
         """J v: derivative images [N, h, w, C] along ``tangents`` (dict key -> array)."""
+        if self.wavefront:
+            return self.wavefront.jvp(values, seed, tangents)
         out = np.empty(self.image_shape, np.float32)
         try:
             for i, sensor in enumerate(self.sensors):
@@ -194,6 +211,8 @@ class SceneRenderer(ImageMap):
         """J^T w: parameter gradients (dict key -> array) for image cotangents [N, h, w, C]."""
         import drjit as dr
         import mitsuba as mi
+        if self.wavefront:
+            return self.wavefront.vjp(values, seed, cotangent)
         grads = {k: np.zeros(np.shape(values[k]), np.float32) for k in self.keys}
         try:
             for i, sensor in enumerate(self.sensors):
@@ -209,10 +228,28 @@ class SceneRenderer(ImageMap):
         return grads
 
     def jacobian(self, values, seed):
-        """Dense J [n, N, h, w, C]: one forward-mode render per unknown (keys in order, C order)."""
+        """Dense J [n, N, h, w, C]: one forward-mode render per unknown (keys in order, C order).
+
+        With the one wavefront (deterministic rungs, whose image channel c depends only on
+        channel c of each parameter), a parameter whose last axis is the C colour channels
+        costs one render per entry, not per entry and channel: the tangent is 1 in all C
+        channels at once, and channel c of its J v is the column of (entry, c).
+        """
         basis = {k: np.zeros(np.shape(values[k]), np.float32) for k in self.keys}
+        channels = self.image_shape[-1]
         columns = []
         for k in self.keys:
+            shape = np.shape(values[k])
+            if self.wavefront and channels > 1 and len(shape) > 1 and shape[-1] == channels:
+                for i in range(basis[k].size // channels):
+                    basis[k].reshape(-1, channels)[i] = 1.0
+                    jv = self.jvp(values, seed, basis)
+                    basis[k].reshape(-1, channels)[i] = 0.0
+                    for c in range(channels):
+                        col = np.zeros_like(jv)
+                        col[..., c] = jv[..., c]
+                        columns.append(col)
+                continue
             for i in range(basis[k].size):
                 basis[k].flat[i] = 1.0
                 columns.append(self.jvp(values, seed, basis))

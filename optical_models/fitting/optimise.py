@@ -9,6 +9,7 @@ through the logistic function, HG g through tanh. The objective is
 residuals (``Run.residuals``). ``Run.level`` runs an optimistix solver step by step (a progress
 bar, a time budget, Ctrl-C through ``catch_sigint``) and keeps the best point of the level.
 """
+import contextlib
 import functools
 import signal
 import time
@@ -17,6 +18,18 @@ import numpy as np
 
 _TINY = 1e-6
 HUTCHINSON_PROBES = 4        # random probes estimating the Jacobian's column norms (LM scaling)
+_STEP_HOOKS = []
+
+
+@contextlib.contextmanager
+def step_hook(fn):
+    """Call ``fn(seconds)`` after every solver step of every ``Run`` inside the block
+    (how ``benchmarks/fit_gn.py`` times and counts single steps of ``fit()``)."""
+    _STEP_HOOKS.append(fn)
+    try:
+        yield fn
+    finally:
+        _STEP_HOOKS.remove(fn)
 
 
 def parameter_kind(key):
@@ -57,6 +70,8 @@ def total_variation(x, eps=1e-3):
 
 
 def make_solver(optimiser, learning_rate, cg_steps, lm_solver="cg"):
+    """The optimistix solver; ``lm_solver``: 'qr' (dense), 'cg' (``normal_cg``: CGLS, ``cg_steps``
+    iterations at most) or 'lineax-cg' (lineax's Normal(CG), one product pair more per solve)."""
     import lineax as lx
     import optax
     import optimistix as optx
@@ -64,10 +79,83 @@ def make_solver(optimiser, learning_rate, cg_steps, lm_solver="cg"):
         return optx.OptaxMinimiser(optax.adam(learning_rate), rtol=0.0, atol=0.0)
     if optimiser == "lm" and lm_solver == "qr":
         return optx.LevenbergMarquardt(rtol=1e-9, atol=1e-12, linear_solver=lx.QR())
-    if optimiser == "lm":
+    if optimiser == "lm" and lm_solver == "lineax-cg":
         return optx.LevenbergMarquardt(rtol=1e-9, atol=1e-12,
                                        linear_solver=lx.Normal(lx.CG(rtol=1e-8, atol=1e-14, max_steps=cg_steps)))
+    if optimiser == "lm":
+        return optx.LevenbergMarquardt(rtol=1e-9, atol=1e-12, linear_solver=normal_cg(cg_steps))
     return optx.LBFGS(rtol=1e-7, atol=1e-10)
+
+
+def normal_cg(max_steps, rtol=1e-8):
+    """A lineax solver: CG on the normal equations A^T A x = A^T b run on A itself (CGLS).
+
+    From x0 = 0: s = A^T b, then per iteration q = A p, x += alpha p, r -= alpha q and, unless it
+    is the last, s = A^T r: k iterations cost k products A p (J v: one forward-mode pass) and k
+    products A^T r (J^T w: one reverse-mode pass); lineax's Normal(CG) spends one more pair on
+    A^T A x0. It stops after ``max_steps`` or once |A^T r| <= rtol |A^T b|. A truncated solve is
+    an inexact Gauss-Newton step (Steihaug: the first iterate is the Cauchy step, each next one
+    lowers the model) and is returned as a success. In exact arithmetic it is Normal(CG)'s x_k.
+    """
+    return _normal_cg_class()(max_steps=int(max_steps), rtol=float(rtol))
+
+
+@functools.lru_cache(maxsize=None)
+def _normal_cg_class():
+    """``normal_cg``'s solver class, made once (lineax and JAX are imported lazily)."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import lineax as lx
+    tree = jax.tree_util
+
+    def dot(a, b):
+        return sum(jnp.vdot(u, v) for u, v in zip(tree.tree_leaves(a), tree.tree_leaves(b)))
+
+    def axpy(alpha, a, b):
+        return tree.tree_map(lambda u, v: alpha * u + v, a, b)
+
+    class NormalCG(lx.AbstractLinearSolver):
+        max_steps: int = eqx.field(static=True)
+        rtol: float = eqx.field(static=True)
+
+        def init(self, operator, options):
+            return operator
+
+        def compute(self, state, vector, options):
+            A, max_steps, rtol = state, self.max_steps, self.rtol
+            s = A.transpose().mv(vector)
+            g0 = dot(s, s)
+            x = tree.tree_map(jnp.zeros_like, s)
+
+            def cond(c):
+                _, _, _, g, k = c
+                return (k < max_steps) & (g > rtol ** 2 * g0) & (g > 0)
+
+            def body(c):
+                x, r, p, g, k = c
+                q = A.mv(p)
+                qq = dot(q, q)
+                alpha = jnp.where(qq > 0, g / jnp.where(qq > 0, qq, 1), 0)
+                x, r, k = axpy(alpha, p, x), axpy(-alpha, q, r), k + 1
+                s = jax.lax.cond(k < max_steps, lambda r: A.transpose().mv(r),
+                                 lambda r: tree.tree_map(jnp.zeros_like, x), r)
+                g_next = dot(s, s)
+                return x, r, axpy(g_next / g, p, s), g_next, k
+
+            x, _, _, _, k = jax.lax.while_loop(cond, body, (x, vector, s, g0, jnp.asarray(0)))
+            return x, lx.RESULTS.successful, {"num_steps": k, "max_steps": max_steps}
+
+        def transpose(self, state, options):
+            return state.transpose(), options
+
+        def conj(self, state, options):
+            return lx.conj(state), options
+
+        def assume_full_rank(self):
+            return False
+
+    return NormalCG
 
 
 class Run:
@@ -219,6 +307,8 @@ class Run:
                 self.first_step_s = dt if self.first_step_s is None else self.first_step_s
                 self.optimise_s += dt
                 self.steps += 1
+                for hook in _STEP_HOOKS:
+                    hook(dt)
                 if bar:
                     bar.update(1)
                     bar.set_postfix(loss="%.4g" % self.best[0] if self.best else "-")

@@ -1,0 +1,208 @@
+"""Gauss-Newton step cost against the number of unknowns: ``python -m benchmarks.fit_gn``.
+
+A Levenberg-Marquardt step (optimistix) costs one primal render of every view plus its linear
+solve: a dense Jacobian (one J v per unknown) and QR, or matrix-free CG on the normal equations
+(J^T r, then one J v and one J^T w per CG iteration). Three problems, 8 orbit views at 32^2, 4 spp,
+dvr_emission_absorption, fitted from a generic start:
+
+- 36 unknowns: ``tf.tau tf.emission`` of the neghip preset (6 control points x RGB x 2);
+- 256: the smoke's extinction on a 4 x 16 x 4 grid;
+- 32^3: the smoke's extinction grid.
+
+Settings, side by side in one process (``--settings``):
+
+- ``before``: one render call per view (``SceneRenderer(wavefront=False)``), each J v and J^T w
+  marching its own primal again; the linear solve as ``fit()`` picks it (QR on the dense
+  Jacobian up to 64 unknowns; above, CG with the same budget as ``after`` so that the step fits
+  in the run: ``fit()``'s default budget is min(n, 256) iterations).
+- ``after``: all views in one wavefront (``bridge.Wavefront``) with the primal radiance kept for
+  the derivative passes, and CG with a budget of ``--cg`` iterations (Marquardt-scaled unknowns:
+  Jacobi-preconditioned).
+
+Per step: the median seconds of steps 2.. (the first compiles), the primal renders, J v and J^T w
+it made, and its cost in renders: seconds / the time of one primal render of all the views at the
+same size and spp, timed in the same process both ways (per view, as ``integrator.render`` and
+the targets do it, and as one wavefront). Writes benchmarks/results/fit_gn.json and
+benchmarks/charts/fit_gn.png.
+"""
+import argparse
+import os
+import time
+
+import numpy as np
+
+from benchmarks.common import save_chart, subplots, write_results
+from benchmarks.fit import DATA, SIZE, VIEWS, smoke_scene, smoke_volume, views
+
+SPP = 4
+
+
+def tf_problem(om, mi):
+    vol = om.load_volume(DATA / "neghip_64x64x64_uint8.nhdr")
+    true = om.TransferFunction.preset("neghip")
+    start = om.TransferFunction(true.x, np.ones_like(true.values()["tau"]), true.values()["albedo"],
+                                np.full_like(true.values()["tau"], 0.5), true.field_range)
+    scene_of = lambda tf: mi.load_dict(om.scene_for_volume(vol, transfer_function=tf, width=SIZE, height=SIZE,
+                                                           model="dvr_emission_absorption", spp=SPP))
+    return vol, scene_of(true), scene_of(start), {"tf.tau": None, "tf.emission": None}
+
+
+def grid_problem(om, mi, shape):
+    vol = smoke_volume(om)
+    true = smoke_scene(om, mi, vol, "dvr_emission_absorption", sigma_t=vol.data, emission=0.5)
+    start = np.full(shape, 0.1 * vol.data.max(), np.float32)
+    scene = smoke_scene(om, mi, vol, "dvr_emission_absorption", sigma_t=start[..., 0], emission=0.5)
+    return vol, true, scene, {"sigma_t": None}
+
+
+PROBLEMS = {"36": lambda om, mi: tf_problem(om, mi),
+            "256": lambda om, mi: grid_problem(om, mi, (4, 16, 4, 1)),
+            "32768": lambda om, mi: grid_problem(om, mi, (32, 32, 32, 1))}
+
+
+class Counted:
+    """Counts SceneRenderer.render / jvp / vjp calls (the benchmark's instrumentation only)."""
+
+    def __init__(self, cls):
+        self.cls, self.calls, self.saved = cls, {"render": 0, "jvp": 0, "vjp": 0}, {}
+
+    def __enter__(self):
+        for name in self.calls:
+            fn = self.saved[name] = getattr(self.cls, name)
+
+            def wrapped(obj, *a, _fn=fn, _name=name, **k):
+                self.calls[_name] += 1
+                return _fn(obj, *a, **k)
+            setattr(self.cls, name, wrapped)
+        return self
+
+    def __exit__(self, *exc):
+        for name, fn in self.saved.items():
+            setattr(self.cls, name, fn)
+
+
+def render_seconds(mi, dr, scene, keys, sensors, wavefront, repeats=3):
+    """Median seconds of one primal render of all the views (fresh values each time: no cache)."""
+    from optical_models.fitting.bridge import SceneRenderer
+    r = SceneRenderer(scene, keys, sensors, spp=SPP, wavefront=wavefront)
+    x = r.values()
+    r.render(x, 0)
+    ts = []
+    for i in range(repeats):
+        xi = {k: v * np.float32(1 + 0.01 * (i + 1)) for k, v in x.items()}
+        t = time.perf_counter()
+        r.render(xi, 0)
+        dr.sync_thread()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+SETTINGS = {   # name: (one wavefront, linear solve up to 64 unknowns, above)
+    "before": (False, "qr", "lineax-cg"),
+    "after-qr": (True, "qr", None),
+    "after": (True, "cg", "cg"),
+}
+SOLVES = {"qr": "dense Jacobian + QR", "lineax-cg": "lineax Normal(CG), %d it.", "cg": "CGLS (normal_cg), %d it."}
+
+
+def step_cost(om, mi, dr, problem, setting, steps, cg):
+    from optical_models.fitting import fit as F
+    from optical_models.fitting import optimise as O
+    from optical_models.fitting import views as V
+    from optical_models.fitting.bridge import SceneRenderer
+    n = int(problem)
+    wavefront, small, large = SETTINGS[setting]
+    solve = small if n <= F.LM_DENSE_MAX else large
+    if solve is None:
+        return None
+    vol, true, scene, params = PROBLEMS[problem](om, mi)
+    sensors, held = views(om, vol, SPP)
+    targets = V.render_views(true, sensors)
+    held_target = V.render_views(true, [held])[0]
+    keys = F.resolve_keys(mi.traverse(scene), list(params))
+    log = []
+    # fit() takes 'qr' or 'cg'; the old lineax solve is swapped in under the name 'cg'
+    SceneRenderer.WAVEFRONT = wavefront
+    F.make_solver = lambda o, lr, k, lm: O.make_solver(o, lr, k, solve if lm == "cg" else lm)
+    try:
+        with Counted(SceneRenderer) as counted, O.step_hook(lambda dt: log.append((dt, dict(counted.calls)))):
+            r = F.fit(scene, list(targets), sensors, params=params, optimiser="lm",
+                      lm_solver="qr" if solve == "qr" else "cg", cg_steps=cg, max_steps=steps, spp=SPP,
+                      held_out=(held, held_target), progress=False)
+    finally:
+        SceneRenderer.WAVEFRONT, F.make_solver = True, O.make_solver
+    per_view = render_seconds(mi, dr, scene, keys, sensors, False)
+    one_launch = render_seconds(mi, dr, scene, keys, sensors, True)
+    dts = [dt for dt, _ in log[1:]]
+    counts = [{k: log[i][1][k] - log[i - 1][1][k] for k in log[i][1]} for i in range(1, len(log))]
+    step_s = float(np.median(dts))
+    median = lambda key: float(np.median([c[key] for c in counts]))
+    return {"unknowns": n, "setting": setting, "wavefront": wavefront,
+            "linear_solve": SOLVES[solve] % cg if "%" in SOLVES[solve] else SOLVES[solve],
+            "steps": len(log), "step_s": step_s, "step_s_all": dts, "first_step_s": log[0][0],
+            "renders_per_step": median("render"), "jvps_per_step": median("jvp"), "vjps_per_step": median("vjp"),
+            "render_s_per_view_calls": per_view, "render_s_one_launch": one_launch,
+            "step_in_renders_per_view_calls": step_s / per_view, "step_in_renders_one_launch": step_s / one_launch,
+            "loss_initial": r.initial_loss, "loss_final": r.final_loss, "held_out_psnr_db": r.held_out["psnr_db"]}
+
+
+def chart(rows):
+    fig, axes = subplots(1, 2, figsize=(10, 3.8))
+    for setting, style in (("before", "o--"), ("after-qr", "^:"), ("after", "s-")):
+        sel = sorted((r for r in rows if r["setting"] == setting), key=lambda r: r["unknowns"])
+        if not sel:
+            continue
+        n = [r["unknowns"] for r in sel]
+        axes[0].plot(n, [r["step_s"] for r in sel], style, label=setting)
+        axes[1].plot(n, [r["step_in_renders_per_view_calls"] for r in sel], style, label=setting + " (per-view render)")
+        axes[1].plot(n, [r["step_in_renders_one_launch"] for r in sel], style, alpha=0.5,
+                     label=setting + " (one-launch render)")
+    axes[1].axhline(5, color="k", lw=0.8, ls=":", label="target: 5 renders")
+    for ax, label in zip(axes, ("seconds per LM step", "LM step / one render of all views")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("unknowns")
+        ax.set_ylabel(label)
+        ax.legend(fontsize=7)
+    fig.suptitle("Gauss-Newton (LM) step cost, %d views %d^2 %d spp, dvr_emission_absorption" % (VIEWS, SIZE, SPP))
+    return fig
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
+    ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--steps", type=int, default=4, help="LM steps per run (the first is not timed)")
+    ap.add_argument("--cg", type=int, default=4, help="CG iterations per step (after; before above 64 unknowns)")
+    ap.add_argument("--out", default=None, help="results folder (default benchmarks/)")
+    args = ap.parse_args(argv)
+    import optical_models as om
+    om.use()
+    import drjit as dr
+    import mitsuba as mi
+    load0 = list(os.getloadavg())
+    rows = []
+    print("%8s %-8s %-30s %8s %7s %5s %5s %10s %10s %9s" % ("unknowns", "setting", "linear solve", "step s", "renders",
+                                                            "J v", "J^T w", "x render*", "x render1", "PSNR dB"))
+    for p in args.problems:
+        for s in args.settings:
+            row = step_cost(om, mi, dr, p, s, args.steps, args.cg)
+            if row is None:
+                continue
+            rows.append(row)
+            print("%8d %-8s %-30s %8.2f %7.0f %5.0f %5.0f %10.1f %10.1f %9.2f" % (
+                row["unknowns"], s, row["linear_solve"], row["step_s"], row["renders_per_step"], row["jvps_per_step"],
+                row["vjps_per_step"], row["step_in_renders_per_view_calls"], row["step_in_renders_one_launch"],
+                row["held_out_psnr_db"]), flush=True)
+            dr.flush_kernel_cache()
+            dr.flush_malloc_cache()
+    print("x render*: step / one render of all views as per-view calls; x render1: / one wavefront render")
+    kw = {"out_dir": args.out} if args.out else {}
+    result = {"benchmark": "fit_gn", "views": VIEWS, "size": SIZE, "spp": SPP, "steps": args.steps, "cg": args.cg,
+              "loadavg_start": load0, "rows": rows}
+    print(write_results("fit_gn", result, **kw))
+    print(save_chart(chart(rows), "fit_gn", **kw))
+
+
+if __name__ == "__main__":
+    main()
