@@ -149,14 +149,14 @@ def step_cost(om, mi, dr, problem, setting, steps, cg):
 def chart(rows):
     fig, axes = subplots(1, 2, figsize=(10, 3.8))
     for setting, style in (("before", "o--"), ("after-qr", "^:"), ("after", "s-")):
-        sel = sorted((r for r in rows if r["setting"] == setting), key=lambda r: r["unknowns"])
-        if not sel:
-            continue
-        n = [r["unknowns"] for r in sel]
-        axes[0].plot(n, [r["step_s"] for r in sel], style, label=setting)
-        axes[1].plot(n, [r["step_in_renders_per_view_calls"] for r in sel], style, label=setting + " (per-view render)")
-        axes[1].plot(n, [r["step_in_renders_one_launch"] for r in sel], style, alpha=0.5,
-                     label=setting + " (one-launch render)")
+        for solve in sorted({r["linear_solve"] for r in rows if r["setting"] == setting}):
+            sel = sorted((r for r in rows if r["setting"] == setting and r["linear_solve"] == solve),
+                         key=lambda r: r["unknowns"])
+            n, label = [r["unknowns"] for r in sel], "%s: %s" % (setting, solve)
+            axes[0].plot(n, [r["step_s"] for r in sel], style, label=label)
+            axes[1].plot(n, [r["step_in_renders_per_view_calls"] for r in sel], style, label=label + " / per-view render")
+            axes[1].plot(n, [r["step_in_renders_one_launch"] for r in sel], style, alpha=0.4,
+                         label=label + " / one-launch render")
     axes[1].axhline(5, color="k", lw=0.8, ls=":", label="target: 5 renders")
     for ax, label in zip(axes, ("seconds per LM step", "LM step / one render of all views")):
         ax.set_xscale("log")
@@ -173,7 +173,8 @@ def main(argv=None):
     ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     ap.add_argument("--steps", type=int, default=4, help="LM steps per run (the first is not timed)")
-    ap.add_argument("--cg", type=int, default=4, help="CG iterations per step (after; before above 64 unknowns)")
+    ap.add_argument("--cg", type=int, nargs="+", default=[2, 4],
+                    help="CG iterations per step: one 'after' row each; 'before' above 64 unknowns uses the largest")
     ap.add_argument("--out", default=None, help="results folder (default benchmarks/)")
     args = ap.parse_args(argv)
     import optical_models as om
@@ -184,18 +185,19 @@ def main(argv=None):
     rows = []
     print("%8s %-8s %-30s %8s %7s %5s %5s %10s %10s %9s" % ("unknowns", "setting", "linear solve", "step s", "renders",
                                                             "J v", "J^T w", "x render*", "x render1", "PSNR dB"))
-    for p in args.problems:
-        for s in args.settings:
-            row = step_cost(om, mi, dr, p, s, args.steps, args.cg)
-            if row is None:
-                continue
-            rows.append(row)
-            print("%8d %-8s %-30s %8.2f %7.0f %5.0f %5.0f %10.1f %10.1f %9.2f" % (
-                row["unknowns"], s, row["linear_solve"], row["step_s"], row["renders_per_step"], row["jvps_per_step"],
-                row["vjps_per_step"], row["step_in_renders_per_view_calls"], row["step_in_renders_one_launch"],
-                row["held_out_psnr_db"]), flush=True)
-            dr.flush_kernel_cache()
-            dr.flush_malloc_cache()
+    runs = [(p, s, k) for p in args.problems for s in args.settings
+            for k in (args.cg if s == "after" else [max(args.cg)])]
+    for p, s, k in runs:
+        row = step_cost(om, mi, dr, p, s, args.steps, k)
+        if row is None:
+            continue
+        rows.append(row)
+        print("%8d %-8s %-30s %8.2f %7.0f %5.0f %5.0f %10.1f %10.1f %9.2f" % (
+            row["unknowns"], s, row["linear_solve"], row["step_s"], row["renders_per_step"], row["jvps_per_step"],
+            row["vjps_per_step"], row["step_in_renders_per_view_calls"], row["step_in_renders_one_launch"],
+            row["held_out_psnr_db"]), flush=True)
+        dr.flush_kernel_cache()
+        dr.flush_malloc_cache()
     print("x render*: step / one render of all views as per-view calls; x render1: / one wavefront render")
     kw = {"out_dir": args.out} if args.out else {}
     result = {"benchmark": "fit_gn", "views": VIEWS, "size": SIZE, "spp": SPP, "steps": args.steps, "cg": args.cg,
