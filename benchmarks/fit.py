@@ -9,12 +9,13 @@ Problems (``--problems``, default all; each row names the problem it came from):
                 dvr_emission_absorption and dvr_single_scatter (L-BFGS), targets by the same model.
 ``multiple``    The smoke's extinction under multiple scattering (albedo 0.9, sun + sky), targets
                 rendered by dvr_multiple_mc at TARGET_SPP (not by a fitting model):
-                - ``grid``: dvr_discrete_ordinates (S4 on a 16^3 solve grid) with L-BFGS, the
-                  solve held fixed between re-solves (``HeldSolve``);
-                - ``mc_cold``: MC + Adam as before (a flat start, lr 0.1, 4 spp) at the grid fit's
-                  wall time, and Mitsuba's tutorial (prbvolpath + mi.ad.Adam) at the same time;
-                - ``mc_warm``: the grid fit continued by MC + Adam (``integrators.mc_adjoint``'s
-                  decorrelated adjoint, a decaying learning rate), MC_TOTAL_S in all.
+                every fit TOTAL_S (5 minutes) from the same flat start:
+                - dvr_discrete_ordinates (S4 on a 16^3 solve grid) with L-BFGS, the solve held
+                  fixed between re-solves (``fit_ms.HeldSolve``);
+                - MC + Adam as before (lr 0.1, 4 spp), and Mitsuba's tutorial (prbvolpath +
+                  mi.ad.Adam);
+                - the grid fit as it stood at WARM_GRID_S, continued by MC + Adam
+                  (``integrators.mc_adjoint``'s decorrelated adjoint, a decaying learning rate).
 ``albedo``      An albedo grid under multiple scattering (known extinction), MC + Adam.
 
 Held-out scores. A deterministic model is scored at its targets' own spp and seed (the true
@@ -29,6 +30,7 @@ the previous file, each row naming its commit) and benchmarks/charts/fit.png.
 """
 import argparse
 import json
+import os
 import pathlib
 import time
 
@@ -173,8 +175,9 @@ def main(argv=None):
     rows = []
 
     def add(name, new):
+        load = list(os.getloadavg())   # the machine is shared: budgets in seconds buy fewer steps under load
         for r in new:
-            r.update(problem_set=name, git_commit=commit)
+            r.update(problem_set=name, git_commit=commit, loadavg_after=load)
         rows.extend(new)
 
     if "tf" in args.problems:

@@ -1,6 +1,6 @@
 """The Monte Carlo problems of ``benchmarks.fit`` (``--problems multiple albedo``): the smoke under
 multiple scattering, targets by dvr_multiple_mc; the held-out score and its noise ceiling, the
-emission-absorption bootstrap, the grid-solver fit with its solve held between rounds, MC + Adam
+the grid-solver fit with its solve held between rounds, MC + Adam
 (cold, as before, and warm with the decorrelated adjoint of ``integrators.mc_adjoint``), and
 Mitsuba's tutorial. See ``benchmarks.fit``'s docstring for the rows.
 """
@@ -16,16 +16,16 @@ SCORE_SPP = 4096   # held-out target and every held-out score (noise ceiling ~45
 TARGET_SEED, HELD_SEED, SCORE_SEED = 10 ** 6, 2 * 10 ** 6, 3 * 10 ** 6
 GRID_MODEL = "dvr_discrete_ordinates"
 GRID_PARAMS = {"order": 4, "resolution": 16, "gather": "trilinear"}  # deterministic lookups for L-BFGS
-BOOT_S = 60        # the emission-absorption bootstrap (tau + emission grids, L-BFGS)
-GRID_LEVELS = (16,)  # L-BFGS rounds at these resolutions first, then at 32^3 (the march's cost ~ resolution)
+WARM_GRID_S = 180  # the warm MC fit starts from the grid fit as it stood after this long
+GRID_LEVELS = (8, 16)  # L-BFGS rounds at these resolutions first, then at 32^3 (the march's cost ~ resolution)
 TAU_CAP = 4 * SMOKE_TAU  # a prior bound on the grid fit's extinction (opaque voxels are unconstrained)
-ROUND_STEPS = 15   # L-BFGS steps between re-solves
+ROUND_STEPS = 25   # L-BFGS steps between re-solves (each round recompiles the solver step)
 GRID_SPP = 1       # the grid model's spp (fixed seed: a deterministic loss)
-TOTAL_S = 300      # every fit of the multiple-scattering problem, bootstrap included (the issue's 5 minutes)
+TOTAL_S = 300      # each fit of the multiple-scattering problem (the issue's 5 minutes)
 TUTORIAL_LR = 0.02 # the tutorial's Adam learning rate (grid values in [0, 1], medium scale SMOKE_TAU)
 MC_LR = 0.1        # MC + Adam as before: learning rate on log(sigma_t), 4 spp
-REFINE = {"learning_rate": 0.03, "end": 0.003, "decay": 0.98, "spp": 8, "majorant_margin": 0.5}
-ALBEDO = {"learning_rate": 0.1, "end": 0.01, "decay": 0.99, "spp": 8, "seconds": 300, "c2f": [8, 16]}
+REFINE = {"learning_rate": 0.03, "end": 0.003, "decay": 0.98, "spp": 4, "majorant_margin": 0.5}
+ALBEDO = {"learning_rate": 0.1, "end": 0.01, "decay": 0.99, "spp": 4, "seconds": 300, "c2f": [8, 16]}
 
 
 class MCProblem:
@@ -110,14 +110,15 @@ def set_sigma_t(mi, scene, grid):
 
 
 def grid_fit(P, start, budget):
-    """L-BFGS on the grid solver's model from ``start``, in rounds of ROUND_STEPS between re-solves."""
+    """L-BFGS on the grid solver's model from ``start``, in rounds of ROUND_STEPS between re-solves;
+    also returns the (time, 32^3 grid) after every round."""
     from optical_models.fitting import fit as F
     om, mi, vol = P.om, P.mi, P.vol
     grid = np.minimum(start, TAU_CAP)
     scene = smoke_scene(om, mi, vol, GRID_MODEL, sigma_t=grid, albedo=P.albedo, integrator_params=GRID_PARAMS)
     integrator = scene.integrator()
     held = HeldSolve(integrator)
-    t0, rounds, steps = time.perf_counter(), [], 0
+    t0, rounds, steps, snapshots = time.perf_counter(), [], 0, []
     levels = list(GRID_LEVELS)
     while time.perf_counter() - t0 < budget:
         n = levels.pop(0) if levels else vol.data.shape[0]
@@ -135,8 +136,9 @@ def grid_fit(P, start, budget):
         rounds.append({"resolution": list(shape), "steps": r.timings["steps"], "loss": r.final_loss,
                        "train_psnr_db": r.train_psnr, "t_s": time.perf_counter() - t0})
         print("grid fit round", rounds[-1], flush=True)
+        snapshots.append((rounds[-1]["t_s"], np.maximum(F.resample(grid[..., None], vol.data.shape + (1,))[..., 0], 0)))
     grid = np.maximum(F.resample(grid[..., None], vol.data.shape + (1,))[..., 0], 0)
-    return grid, time.perf_counter() - t0, rounds, steps, held.solves
+    return grid, time.perf_counter() - t0, rounds, steps, held.solves, snapshots
 
 
 def grid_own_score(P, grid):
@@ -183,50 +185,33 @@ def mc_cold(P, budget):
     return r.values[next(iter(r.values))][..., 0], time.perf_counter() - t, r
 
 
-def bootstrap(P, budget):
-    """Nimier-David et al. 2022's start for dense media: an emissive, non-scattering fit
-    (dvr_emission_absorption, L-BFGS on the tau and emission grids, coarse to fine), whose
-    emission absorbs the scattered light; its tau starts the scattering fits."""
-    from optical_models.fitting import fit as F
-    init = np.full(P.vol.data.shape, 0.1 * SMOKE_TAU, np.float32)
-    scene = smoke_scene(P.om, P.mi, P.vol, "dvr_emission_absorption", sigma_t=init,
-                        emission=P.om.Volume(np.full_like(init, 0.5), spacing=P.vol.spacing,
-                                             origin=P.vol.origin).to_mitsuba())
-    t = time.perf_counter()
-    r = F.fit(scene, list(P.targets), P.sensors, params={"sigma_t": None, "emission": None}, optimiser="lbfgs",
-              coarse_to_fine=[8, 16], max_steps=400, spp=1, time_budget_s=budget, progress=False)
-    key = next(k for k in r.values if k.endswith("sigma_t.data"))
-    return np.minimum(r.values[key][..., 0], TAU_CAP), time.perf_counter() - t, r
-
-
 def multiple_scattering(om, mi, dr, vol):
     P = MCProblem(om, mi, vol, ALBEDO_MS)
     problem = "smoke extinction 32^3 under multiple scattering (albedo %g, sun + sky), %d views %dx%d" % (
         ALBEDO_MS, VIEWS, SIZE, SIZE)
-    boot, bwall, r = bootstrap(P, BOOT_S)
-    rows = [P.row(problem, "dvr_emission_absorption (tau + emission)", "bootstrap: optimistix lbfgs on the tau and "
-                  "emission grids, coarse-to-fine 8-16-32, 1 spp; scored as extinction at albedo %g" % ALBEDO_MS,
-                  boot, P.albedo, bwall, vol.data, fit=r, target_s=P.target_s)]
-    grid, gwall, rounds, steps, solves = grid_fit(P, boot, TOTAL_S - bwall)
-    rows.append(P.row(problem, "%s S%d" % (GRID_MODEL, GRID_PARAMS["order"]),
-                      "the bootstrap above, then optimistix lbfgs in rounds of %d steps with the %d^3 S4 solve held "
-                      "between rounds (%d solves), %s then 32^3, %d spp" % (
-                          ROUND_STEPS, GRID_PARAMS["resolution"], solves,
-                          "-".join("%d^3" % n for n in GRID_LEVELS), GRID_SPP),
-                      grid, P.albedo, bwall + gwall, vol.data, steps=steps, rounds=rounds, grid_stage_s=gwall,
-                      held_out_psnr_own_model_db=grid_own_score(P, grid)))
-    warm, mwall, r = mc_adam(P, "sigma_t", boot, TOTAL_S - bwall, REFINE)
-    rows.append(P.row(problem, "dvr_multiple_mc (warm start)",
-                      "the bootstrap above, then optimistix adam on log(sigma_t): decorrelated adjoint "
-                      "(mc_adjoint), lr %g decaying x%g per step to %g, %d spp, majorant margin %g"
-                      % (REFINE["learning_rate"], REFINE["decay"], REFINE["end"], REFINE["spp"],
-                         REFINE["majorant_margin"]), warm, P.albedo, bwall + mwall, vol.data, fit=r, mc_stage_s=mwall))
+    flat = np.full(vol.data.shape, 0.1 * SMOKE_TAU, np.float32)
+    grid, gwall, rounds, steps, solves, snapshots = grid_fit(P, flat, TOTAL_S)
+    rows = [P.row(problem, "%s S%d" % (GRID_MODEL, GRID_PARAMS["order"]),
+                  "optimistix lbfgs from the flat start, in rounds of %d steps with the %d^3 S4 solve held between "
+                  "rounds (%d solves), %s then 32^3, %d spp" % (
+                      ROUND_STEPS, GRID_PARAMS["resolution"], solves, "-".join("%d^3" % n for n in GRID_LEVELS),
+                      GRID_SPP),
+                  grid, P.albedo, gwall, vol.data, steps=steps, rounds=rounds,
+                  held_out_psnr_own_model_db=grid_own_score(P, grid), target_s=P.target_s)]
     cold, cwall, r = mc_cold(P, TOTAL_S)
     rows.append(P.row(problem, "dvr_multiple_mc (as before)", "optimistix adam, lr %g, 4 spp, flat start, "
                       "coarse-to-fine 8-16-32" % MC_LR, cold, P.albedo, cwall, vol.data, fit=r))
     base, twall, iters = tutorial_baseline(om, mi, dr, P, TOTAL_S, 4)
     rows.append(P.row(problem, "prbvolpath (heterogeneous)", "Mitsuba tutorial: mi.ad.Adam lr %g, upsample "
                       "8-16-32" % TUTORIAL_LR, base, P.albedo, twall, vol.data, steps=iters))
+    t_start, start = max((s for s in snapshots if s[0] <= WARM_GRID_S), key=lambda s: s[0], default=snapshots[0])
+    warm, mwall, r = mc_adam(P, "sigma_t", start, max(TOTAL_S - t_start, 1), REFINE)
+    rows.append(P.row(problem, "%s S4, then dvr_multiple_mc" % GRID_MODEL,
+                      "the grid fit above as it stood at %.0f s, then optimistix adam on log(sigma_t): decorrelated "
+                      "adjoint (mc_adjoint), lr %g decaying x%g per step to %g, %d spp, majorant margin %g"
+                      % (t_start, REFINE["learning_rate"], REFINE["decay"], REFINE["end"], REFINE["spp"],
+                         REFINE["majorant_margin"]), warm, P.albedo, t_start + mwall, vol.data, fit=r,
+                      grid_stage_s=t_start, mc_stage_s=mwall))
     return rows
 
 
