@@ -1,5 +1,5 @@
-"""``dvr_auto``: renders with, and how it picks, the model: the cheapest rung of Max's ladder whose
-predicted error against full multiple scattering (eq15) is within tolerance.
+"""``dvr_auto``: renders with, and how it picks, the model: the cheapest rung of Max's ladder (or
+grid solver) whose predicted error against full multiple scattering (eq15) is within tolerance.
 
 Error of an image x against the multiple-scattering image y is the relative
 L2 error  e(x) = ||x - y||_2 / ||y||_2  over all pixels and channels.
@@ -19,9 +19,20 @@ L2 error  e(x) = ||x - y||_2 / ||y||_2  over all pixels and channels.
    prediction is within ``tolerance`` wins; otherwise ``dvr_multiple_mc``.
    The deterministic rungs' own quadrature error is not part of the estimate
    (it is controlled by their step size, and tests hold it far below 1%).
-The probe costs a few percent of a full render; the choice and the estimates
-are kept in a ``Choice`` for logging.
+3. No rung within tolerance: the cheapest way to reach it. Monte Carlo's noise
+   at ``probe_spp`` (e_mc = ||m1 - m2|| / sqrt(2) / ||y||, falling as 1/sqrt(spp),
+   bias 0) and its warm probe time per sample give its cost at the full film,
+   t_mc = t_probe/(pixels·spp)·pixels_film·probe_spp·(e_mc/tolerance)². Each grid
+   candidate (S4 and S8 at 16 and 32 voxels, ``auto_grid``) has a predicted error
+   e_ss·r from the probe's multiply scattered share e_ss and the medium's optical
+   depth per cell, structure and anisotropy; those within tolerance are costed as
+   solve (cells · directions · iterations) + gather (dvr_single_scatter's time at
+   the spp its noise, measured by two 4-spp probes, needs within the rest of the
+   tolerance). The cheapest candidate wins.
+The probe costs a few percent of a full render; the choice, the predicted errors
+and the costs are kept in a ``Choice`` and logged in one line.
 """
+import time
 import contextlib
 import math
 from dataclasses import dataclass, field
@@ -32,7 +43,8 @@ import numpy as np
 
 from optical_models.errors import InputError
 
-from .media import optical_properties
+from . import auto_grid
+from .media import optical_properties, scene_media
 from .params import register_integrator
 
 
@@ -45,11 +57,16 @@ class Choice:
     model: str
     params: dict
     reason: str
-    estimates: dict = field(default_factory=dict)   # rung -> predicted relative error
+    estimates: dict = field(default_factory=dict)   # rung or candidate -> predicted relative error
+    costs: dict = field(default_factory=dict)       # candidate -> predicted seconds at the tolerance
+    note: str = ""                                  # why no grid solver was considered
 
     def __str__(self):
         est = ", ".join("%s %.2g" % (k, v) for k, v in self.estimates.items())
-        return "dvr_auto chose %s (%s)%s" % (self.model, self.reason, "; predicted errors: " + est if est else "")
+        cost = ", ".join("%s %.3g s" % (k, v) for k, v in self.costs.items())
+        return "dvr_auto chose %s (%s)%s%s%s" % (self.model, self.reason, "; predicted errors: " + est if est else "",
+                                                "; predicted cost at the tolerance: " + cost if cost else "",
+                                                "; " + self.note if self.note else "")
 
 
 def max_albedo(scene, samples=4096, seed=0):
@@ -91,8 +108,38 @@ def _resized(scene, size):
     return manager()
 
 
+def film_pixels(scene):
+    crop = mi.traverse(scene)
+    key = next(k for k in crop.keys() if k.endswith("film.crop_size"))
+    return int(np.prod(np.array(crop[key])))
+
+
+GRID_EMITTERS = ("DirectionalEmitter", "PointLight", "ConstantBackgroundEmitter")   # as grid_scene.scene_lights
+
+
+def grid_medium(scene):
+    """(the one medium a grid solver would solve, whether the lights are grey, "") or (None, None,
+    why the grid solvers do not apply); without importing the solvers (JAX: ~10 s cold)."""
+    from .grid_scene import SAMPLED_EMITTERS, refuse_opaque_inside
+    media = scene_media(scene)
+    if len(media) != 1:
+        return None, None, "grid solvers not considered: %d media (they need one)" % len(media)
+    grey = True
+    for emitter in scene.emitters():
+        kind = emitter.class_name()
+        if kind not in GRID_EMITTERS + tuple(SAMPLED_EMITTERS):
+            return None, None, "grid solvers not considered: emitter %s" % kind
+        values = [np.ravel(np.array(v)) for k, v in mi.traverse(emitter).items() if k.endswith(".value")]
+        grey = grey and kind in GRID_EMITTERS and all(np.ptp(v) == 0 for v in values)
+    try:
+        refuse_opaque_inside(scene, media[0], "dvr_auto")
+    except InputError as e:
+        return None, None, "grid solvers not considered: %s" % e
+    return media[0], grey, ""
+
+
 def choose(scene, tolerance=0.01, probe_size=32, probe_spp=64, seed=0, rung_params=None):
-    """Pick the cheapest adequate rung for ``scene``; returns a ``Choice``."""
+    """Pick the cheapest adequate model for ``scene``; returns a ``Choice``."""
     rung_params = rung_params or {}
     if not scene.emitters():
         return Choice(RUNGS[0][0], dict(rung_params), "no emitters: nothing to scatter, exact")
@@ -101,23 +148,56 @@ def choose(scene, tolerance=0.01, probe_size=32, probe_spp=64, seed=0, rung_para
 
     def render(name, params, spp, s):
         integrator = mi.load_dict(dict({"type": name}, **params))
-        return np.array(mi.render(scene, integrator=integrator, spp=spp, seed=s), np.float64)
+        t0 = time.perf_counter()
+        image = mi.render(scene, integrator=integrator, spp=spp, seed=s)
+        dr.eval(image)
+        dr.sync_thread()
+        return np.array(image, np.float64), time.perf_counter() - t0
 
+    pixels = film_pixels(scene)
     with _resized(scene, probe_size):
-        m = [render(FULL[0], FULL[1], probe_spp, seed + i) for i in (0, 1)]
-        s = [render(FULL[0], dict(FULL[1], max_depth=2), probe_spp, seed + i) for i in (0, 1)]
-        x = render(RUNGS[0][0], dict(rung_params), 1, seed)
-        norm2 = max(float(np.vdot(m[0], m[1])), 1e-30)
-        bias2 = {RUNGS[0][0]: float(np.vdot(m[0] - x, m[1] - x)),
-                 RUNGS[1][0]: float(np.vdot(m[0] - s[0], m[1] - s[1]))}
-    estimates = {}
-    for name, params in RUNGS:
-        err = float(np.sqrt(max(bias2[name], 0.0) / norm2))
-        estimates[name] = err
-        if err <= tolerance:
-            return Choice(name, dict(params, **rung_params),
-                          "predicted error %.2g <= tolerance %.2g" % (err, tolerance), estimates)
-    return Choice(FULL[0], dict(FULL[1]), "no cheaper rung within tolerance %.2g" % tolerance, estimates)
+        probe_pixels = film_pixels(scene)
+        (m0, _), (m1, t_mc) = (render(FULL[0], FULL[1], probe_spp, seed + i) for i in (0, 1))   # m1 warm
+        s = [render(FULL[0], dict(FULL[1], max_depth=2), probe_spp, seed + i)[0] for i in (0, 1)]
+        x = render(RUNGS[0][0], dict(rung_params), 1, seed)[0]
+        norm2 = max(float(np.vdot(m0, m1)), 1e-30)
+        bias2 = {RUNGS[0][0]: float(np.vdot(m0 - x, m1 - x)),
+                 RUNGS[1][0]: float(np.vdot(m0 - s[0], m1 - s[1]))}
+        estimates = {}
+        for name, params in RUNGS:
+            err = float(np.sqrt(max(bias2[name], 0.0) / norm2))
+            estimates[name] = err
+            if err <= tolerance:
+                return Choice(name, dict(params, **rung_params),
+                              "predicted error %.2g <= tolerance %.2g" % (err, tolerance), estimates)
+        e_mc = float(np.sqrt(np.sum((m0 - m1) ** 2) / 2 / norm2))          # one probe render's noise
+        costs = {FULL[0]: t_mc / (probe_pixels * probe_spp) * pixels * probe_spp * (e_mc / tolerance) ** 2}
+        medium, grey_lights, note = grid_medium(scene)
+        grid = {}
+        if medium is not None:
+            structures = {r: auto_grid.medium_structure(scene, medium, r) for r in auto_grid.RESOLUTIONS}
+            for model, params in auto_grid.CANDIDATES:
+                structure = structures[params["resolution"]]
+                key = "%s order=%d resolution=%d" % (model, params["order"], params["resolution"])
+                estimates[key] = auto_grid.predict(estimates[RUNGS[1][0]], structure, auto_grid.phase_g(medium),
+                                                   params["order"])
+                if estimates[key] < tolerance:
+                    grid[key] = (model, params, structure)
+        if grid:            # the gather's noise and time: two dvr_single_scatter probes at 4 spp
+            (g0, _), (g1, t_ss) = (render(RUNGS[1][0], dict(RUNGS[1][1]), 4, seed + 10 + i) for i in (0, 1))
+            e_g = float(np.sqrt(np.sum((g0 - g1) ** 2) / 2 / norm2))
+            per_sample = auto_grid.GATHER_FACTOR * t_ss / (probe_pixels * 4) * pixels
+            for key, (model, params, structure) in grid.items():
+                budget2 = tolerance ** 2 - estimates[key] ** 2
+                spp = max(1.0, 4 * e_g ** 2 / budget2)
+                structure = structure[:3] + (structure[3] and grey_lights,) + structure[4:]
+                costs[key] = auto_grid.solve_seconds(structure, params["order"]) + per_sample * spp
+    best = min(costs, key=costs.get)
+    if best == FULL[0]:
+        return Choice(FULL[0], dict(FULL[1]), "no cheaper rung or grid solver within tolerance %.2g" % tolerance,
+                      estimates, costs, note)
+    model, params, _ = grid[best]
+    return Choice(model, dict(params), "the cheapest within tolerance %.2g" % tolerance, estimates, costs, note)
 
 
 def _checked(props, field, default, integer=False):
@@ -131,7 +211,7 @@ def _checked(props, field, default, integer=False):
 
 
 class AutoIntegrator(mi.ad.integrators.common.ADIntegrator):
-    r"""The cheapest adequate rung of Max's ladder (``dvr_auto``)
+    r"""The cheapest adequate rung of Max's ladder or grid solver (``dvr_auto``)
 
     .. pluginparameters::
 
@@ -159,12 +239,20 @@ class AutoIntegrator(mi.ad.integrators.common.ADIntegrator):
     No emitters or albedo 0 make emission + absorption exact without a probe; otherwise
     two pairs of independent ``dvr_multiple_mc`` probes (unbounded and max_depth 2, same
     seeds) give unbiased estimates of the squared errors ``<m1 - x, m2 - x> / <m1, m2>``
-    (the module docstring derives them). The choice is made once per scene and logged.
+    (the module docstring derives them). When neither cheap rung is within tolerance it
+    takes the cheaper of ``dvr_multiple_mc`` at the spp the tolerance needs and a grid
+    solver (``dvr_discrete_ordinates`` S4 or S8 at 16 or 32 voxels) whose predicted error
+    is within it: solve + gather cost against Monte Carlo's (``integrators.auto_grid``
+    states the model and its measurements). The choice is made once per scene and logged
+    in one line with every candidate's predicted error and cost.
 
     **Where it fails:** the prediction is statistical (probe noise at ``probe_spp``) and
     made at ``probe_size``, so an error concentrated in a few pixels of the full image
     can be missed; the rungs' own quadrature error is not part of it (their step size
-    controls it). A scene changed after the first render keeps its first choice.
+    controls it). The grid solvers' error and cost are a model fitted to three measured
+    scenes (``auto_grid``: where it fails); the costs are for the film's size at the
+    tolerance, not for the spp the caller renders with. A scene changed after the first
+    render keeps its first choice.
     """
 
     def __init__(self, props):

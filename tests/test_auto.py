@@ -2,6 +2,9 @@
 
 no emitters -> emission+absorption (exact); albedo 0 -> emission+absorption (exact);
 thin low-albedo haze -> single scattering; dense cloud with albedo 0.99 -> multiple scattering.
+Grid solvers: a homogeneous cube seen on a large film (Monte Carlo's cost grows with the pixels,
+the solve's does not) -> discrete ordinates; the same cube on a small film, or a medium of random
+voxels (structure the grid cannot hold) -> Monte Carlo.
 """
 import mitsuba as mi
 import numpy as np
@@ -14,7 +17,8 @@ from optical_models.io.scenes import make_integrator
 T = mi.ScalarTransform4f
 
 
-def cube_scene(sigma_t, albedo, lights=True, size=16, sky=0.2, emission=0.05):
+def cube_scene(sigma_t, albedo, lights=True, size=16, sky=0.2, emission=0.05, medium=None):
+    """The probes render at most 32 pixels on the long side, so a large ``size`` costs only the film."""
     scene = {
         "type": "scene",
         "integrator": {"type": "dvr_auto"},
@@ -22,8 +26,8 @@ def cube_scene(sigma_t, albedo, lights=True, size=16, sky=0.2, emission=0.05):
                    "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
                    "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"}}},
         "box": {"type": "cube", "bsdf": {"type": "null"},
-                "interior": {"type": "dvr", "sigma_t": sigma_t, "albedo": albedo,
-                             "emission": emission}},
+                "interior": medium or {"type": "dvr", "sigma_t": sigma_t, "albedo": albedo,
+                                       "emission": emission}},
     }
     if lights:
         scene["sun"] = {"type": "directional", "direction": [0.3, -1, -0.4], "irradiance": 2.0}
@@ -52,6 +56,36 @@ def test_thin_haze_is_single_scattering():
 def test_dense_cloud_is_multiple_scattering():
     c = choose(cube_scene(5.0, 0.99), tolerance=0.01)
     assert c.model == "dvr_multiple_mc", c
+
+
+PROBE = dict(probe_size=16, probe_spp=16)      # small probes: the decisions below have wide margins
+
+
+def test_large_film_picks_a_grid_solver():
+    """A homogeneous cube (optical depth 4, albedo 0.9) on a 2048² film at tolerance 0.03: predicted
+    S_N error 0.013-0.018 (single scattering 0.57), Monte Carlo ~1e4 s against ~400 s for a solve +
+    gather (measured 1.2e4 vs 366 s: a 30x margin, wide against the machine's load)."""
+    c = choose(cube_scene(2.0, 0.9, size=2048, sky=0, emission=0), tolerance=0.03, **PROBE)
+    assert c.model == "dvr_discrete_ordinates" and c.params["resolution"] in (16, 32), c
+    assert c.costs[min(c.costs, key=c.costs.get)] < c.costs["dvr_multiple_mc"] and "predicted cost" in str(c), c
+
+
+def test_small_film_keeps_monte_carlo():
+    """The same cube on 16² at tolerance 0.1: the grid solvers are within it (0.018) but a solve
+    (>= 6 s predicted) costs far more than Monte Carlo's few hundredths of a second."""
+    c = choose(cube_scene(2.0, 0.9, size=16, sky=0, emission=0), tolerance=0.1, **PROBE)
+    assert c.model == "dvr_multiple_mc" and any("ordinates" in k for k in c.costs), c
+
+
+def test_structured_medium_keeps_monte_carlo():
+    """Random voxels (64³, sigma_t uniform in [0, 4]) on a 2048² film: the structure the 16³/32³
+    grid cannot hold puts every grid candidate's predicted error above 0.03."""
+    rng = np.random.default_rng(1)
+    grid = mi.VolumeGrid(rng.uniform(0, 4, (64, 64, 64, 1)).astype(np.float32))
+    medium = {"type": "dvr", "albedo": 0.9, "sigma_t": {"type": "gridvolume", "grid": grid}}
+    c = choose(cube_scene(2.0, 0.9, size=2048, sky=0, emission=0, medium=medium), tolerance=0.03, **PROBE)
+    grid = [k for k in c.estimates if "ordinates" in k]
+    assert c.model == "dvr_multiple_mc" and grid and all(c.estimates[k] > 0.03 for k in grid), c
 
 
 def test_plugin_renders_and_logs_its_choice():

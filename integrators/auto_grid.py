@@ -1,0 +1,91 @@
+"""``dvr_auto``'s model of the grid solvers: predicted error and cost of an S_N solve + gather.
+
+A grid solver renders E + S_1 exactly and takes the multiply scattered share from the grid, so
+its error is a fraction r of that share, whose size the probe already measures (it is the
+predicted error of ``dvr_single_scatter``, e_ss):
+
+    e_grid = e_ss · r,   r = R0 + R1·min(tau_cell, 1) + K·s + A·g^(N+2)
+
+* tau_cell: the optical depth across one solver cell (the cells' mean extinction times their
+  longest side, weighted by itself). R0, R1 from S4 on the isotropic homogeneous cube
+  (grid_solvers.json, 359cc98, r = e / e_ss with e_ss = 0.568): r = 0.0498 at tau_cell 0.5 (8³),
+  0.0345 at 0.33 (12³), 0.0225 at 0.125 (32³), a line through the first and last.
+* s: the structure the grid cannot hold, ||sigma_t - its cell means|| / ||sigma_t|| over
+  4 x 4 x 4 samples per cell. K by least squares over the smoke (same file, e_ss = 0.504; S4
+  r = 0.32 at 8, 0.27 at 12, 0.11 at 32³ voxels, where s = 0.80, 0.68, 0.33 and tau_cell 3-5,
+  capped at 1: the cube measured the linear term only to 0.5): predicted 0.30, 0.27, 0.17.
+  Checked against S8 at 32³ (grid_solvers_equal_error.json, not fitted): smoke r 0.148
+  (predicted 0.173).
+* A·g^(N+2) (the square of the delta-M residual f = g^(N/2+1)): the MCML slab, HG g = 0.75
+  (grid_slab.json, 7012b0f, diffuse R error over its multiply scattered share 0.84): S4 -8.0%
+  -> r 0.095 (A 0.53), S8 -2.2% -> r 0.026 (A 0.46); A = 0.53.
+
+Cost: solve time = C_SWEEP · cells · N(N+2) directions · iterations · channels (1 for a grey
+medium under grey lights), C_SWEEP = 7e-7 s from the two S8 32³ solves of
+grid_solvers_equal_error.json (cube 28.2 s for 16 iterations: 6.7e-7; smoke 144 s for 78: 7.0e-7;
+JAX compilation included), iterations = ln(1e-4) / ln(a_max) (source iteration's contraction
+bounded by the albedo: 87 at a = 0.9, against 78 measured on the smoke and 16 on the cube);
+gather = GATHER_FACTOR times ``dvr_single_scatter``'s time at the spp its noise needs
+(grid_gather.json: 1.04-1.13 x at equal spp, stochastic gather).
+
+**Where it fails.** Four measured scenes ground it (one homogeneous cube, one smoke, one slab):
+other structure (thin sheets, hard shadows cast inside the medium) can make r larger than
+predicted; the iteration count is an upper bound for media that leak light (5x too high on
+the cube), so the cost is pessimistic there; the timings are of this 2-core machine at load
+3-8, and a different CPU (or a GPU for JAX) moves every cost constant.
+"""
+import math
+
+import drjit as dr
+import numpy as np
+
+R0, R1 = 0.0134, 0.0728
+K_STRUCTURE = 0.264
+A_ANISO = 0.53
+C_SWEEP = 7e-7
+GATHER_FACTOR = 1.13
+SOLVE_TOL = 1e-4
+RESOLUTIONS = (16, 32)
+CANDIDATES = tuple(("dvr_discrete_ordinates", {"order": n, "resolution": r}) for n in (4, 8) for r in RESOLUTIONS)
+
+
+def medium_structure(scene, medium, resolution):
+    """(tau_cell, s, cells, grey, a_max) of the medium on ``resolution`` voxels along its longest
+    axis (or an (nx, ny, nz) tuple)."""
+    from .grid_scene import fine_samples
+    fine = tuple(2 * int(n) for n in resolution) if isinstance(resolution, tuple) else 2 * resolution
+    with dr.suspend_grad():
+        samples, (spacing, _, _) = fine_samples(scene, medium, fine)     # 4 samples per cell axis
+    sigma_t, albedo = (np.array(v, np.float32) for v in samples[:2])
+    grey = bool(np.all(sigma_t[..., 1:] == sigma_t[..., :1]) and np.all(albedo[..., 1:] == albedo[..., :1]))
+    sigma = sigma_t.mean(-1, dtype=np.float64)
+    nz, ny, nx = (n // 4 for n in sigma.shape)
+    blocks = sigma.reshape(nz, 4, ny, 4, nx, 4)
+    means = blocks.mean(axis=(1, 3, 5))
+    residual = blocks - means[:, None, :, None, :, None]
+    s = float(np.sqrt(np.sum(residual ** 2) / max(np.sum(sigma ** 2), 1e-30)))
+    tau = means * 4 * max(spacing)
+    tau_cell = float(np.sum(tau ** 2) / max(np.sum(tau), 1e-30))
+    return tau_cell, s, nx * ny * nz, grey, float(albedo.max())
+
+
+def phase_g(medium):
+    """Henyey-Greenstein g of the medium's phase function (0 for isotropic and others)."""
+    from .grid_scene import phase_spec
+    try:
+        spec = phase_spec(medium)
+    except Exception:
+        return 0.0
+    return abs(spec[1]) if isinstance(spec, tuple) else 0.0
+
+
+def predict(e_ss, structure, g, order):
+    """Predicted relative L2 error of S_``order`` on a medium of ``structure`` (medium_structure)."""
+    tau_cell, s = structure[:2]
+    return e_ss * (R0 + R1 * min(tau_cell, 1.0) + K_STRUCTURE * s + A_ANISO * g ** (order + 2))
+
+
+def solve_seconds(structure, order):
+    _, _, cells, grey, a_max = structure
+    iterations = math.log(SOLVE_TOL) / math.log(min(max(a_max, 1e-3), 0.999))
+    return C_SWEEP * cells * order * (order + 2) * iterations * (1 if grey else 3)
