@@ -9,8 +9,10 @@ Monte Carlo noise: with two independent renders x1, x2 of the chosen model
 y1, y2 of the reference, <x1 - y1, x2 - y2> is an unbiased estimate of
 ||E x - E y||^2, and the realised error is its square root over ||y||. (When
 the choice is dvr_multiple_mc itself the bias is zero by construction; the
-render's noise at ``--spp`` is reported beside it.) Prints a table and writes
-benchmarks/results/auto.json.
+render's noise at ``--spp`` is reported beside it.) Each row also keeps every candidate's
+predicted error and, where no cheap rung was within tolerance, the predicted cost at the
+tolerance of Monte Carlo and of the grid solvers within it (``integrators.auto_grid``).
+Prints a table and writes benchmarks/results/auto.json.
 """
 import argparse
 
@@ -45,8 +47,9 @@ def main(argv=None):
         norm2 = np.sum(((h1 + h2) / 2) ** 2)
         realised = float(np.sqrt(max(np.vdot(x1 - h1, x2 - h2), 0.0) / norm2))
         render_noise = float(np.sqrt(np.sum((x1 - x2) ** 2) / 2 / norm2))
-        rows.append({"scene": name, "choice": choice.model, "reason": choice.reason,
-                     "predicted": choice.estimates, "realised_model_error": realised,
+        rows.append({"scene": name, "choice": choice.model, "params": choice.params, "reason": choice.reason,
+                     "predicted": choice.estimates, "predicted_cost_s": choice.costs, "grid_note": choice.note,
+                     "realised_model_error": realised,
                      "render_noise_at_spp": render_noise, "within_tolerance": realised <= args.tolerance})
         print("%-16s %-26s realised model error %.4f (render noise at %d spp %.4f)  %s" % (
             name, choice.model, realised, args.spp, render_noise, choice))
