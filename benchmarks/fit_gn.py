@@ -26,13 +26,16 @@ the targets do it, and as one wavefront). Writes benchmarks/results/fit_gn.json 
 benchmarks/charts/fit_gn.png.
 """
 import argparse
+import json
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
 
 from benchmarks.common import save_chart, subplots, write_results
-from benchmarks.fit import DATA, SIZE, VIEWS, smoke_scene, smoke_volume, views
+from benchmarks.fit import DATA, ROOT, SIZE, VIEWS, smoke_scene, smoke_volume, views
 
 SPP = 4
 
@@ -176,11 +179,16 @@ def main(argv=None):
     ap.add_argument("--cg", type=int, nargs="+", default=[2, 4],
                     help="CG iterations per step: one 'after' row each; 'before' above 64 unknowns uses the largest")
     ap.add_argument("--out", default=None, help="results folder (default benchmarks/)")
+    ap.add_argument("--row", nargs=3, metavar=("UNKNOWNS", "SETTING", "CG"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    import optical_models as om
-    om.use()
-    import drjit as dr
-    import mitsuba as mi
+    if args.row:   # one row in this process (its fit and its render baselines side by side)
+        import optical_models as om
+        om.use()
+        import drjit as dr
+        import mitsuba as mi
+        row = step_cost(om, mi, dr, args.row[0], args.row[1], args.steps, int(args.row[2]))
+        print("ROW " + json.dumps(row))
+        return
     load0 = list(os.getloadavg())
     rows = []
     print("%8s %-8s %-30s %8s %7s %5s %5s %10s %10s %9s" % ("unknowns", "setting", "linear solve", "step s", "renders",
@@ -188,7 +196,13 @@ def main(argv=None):
     runs = [(p, s, k) for p in args.problems for s in args.settings
             for k in (args.cg if s == "after" else [max(args.cg)])]
     for p, s, k in runs:
-        row = step_cost(om, mi, dr, p, s, args.steps, k)
+        # one process per row: a long-lived process rendering many scenes can hang in the JIT (Mitsuba #1533)
+        out = subprocess.run([sys.executable, "-m", "benchmarks.fit_gn", "--steps", str(args.steps),
+                              "--row", p, s, str(k)], capture_output=True, text=True, cwd=ROOT)
+        lines = [line for line in out.stdout.splitlines() if line.startswith("ROW ")]
+        if out.returncode or not lines:
+            sys.exit("row %s %s %d failed:\n%s" % (p, s, k, out.stderr[-3000:]))
+        row = json.loads(lines[-1][4:])
         if row is None:
             continue
         rows.append(row)
@@ -196,8 +210,6 @@ def main(argv=None):
             row["unknowns"], s, row["linear_solve"], row["step_s"], row["renders_per_step"], row["jvps_per_step"],
             row["vjps_per_step"], row["step_in_renders_per_view_calls"], row["step_in_renders_one_launch"],
             row["held_out_psnr_db"]), flush=True)
-        dr.flush_kernel_cache()
-        dr.flush_malloc_cache()
     print("x render*: step / one render of all views as per-view calls; x render1: / one wavefront render")
     kw = {"out_dir": args.out} if args.out else {}
     result = {"benchmark": "fit_gn", "views": VIEWS, "size": SIZE, "spp": SPP, "steps": args.steps, "cg": args.cg,
