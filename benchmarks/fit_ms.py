@@ -21,6 +21,7 @@ GRID_LEVELS = (8, 16)  # L-BFGS rounds at these resolutions first, then at 32^3 
 TAU_CAP = 4 * SMOKE_TAU  # a prior bound on the grid fit's extinction (opaque voxels are unconstrained)
 ROUND_STEPS = 25   # L-BFGS steps between re-solves (each round recompiles the solver step)
 GRID_SPP = 1       # the grid model's spp (fixed seed: a deterministic loss)
+TV_WEIGHT = 1e-5   # chosen by benchmarks/fit_views.py for this smoke at 8 orbit views (EA model, same held-out direction)
 TOTAL_S = 300      # each fit of the multiple-scattering problem (the issue's 5 minutes)
 TUTORIAL_LR = 0.02 # the tutorial's Adam learning rate (grid values in [0, 1], medium scale SMOKE_TAU)
 MC_LR = 0.1        # MC + Adam as before: learning rate on log(sigma_t), 4 spp
@@ -129,7 +130,7 @@ def grid_fit(P, start, budget):
         left = budget - (time.perf_counter() - t0)
         r = F.fit(scene, list(P.targets), P.sensors, params={"sigma_t": grid}, model=integrator,
                   optimiser="lbfgs", max_steps=ROUND_STEPS, spp=GRID_SPP, time_budget_s=max(left, 1),
-                  progress=False)
+                  tv_weight=TV_WEIGHT, progress=False)
         # opaque voxels have no gradient: L-BFGS may push them anywhere; the solve needs finite ones
         grid = np.minimum(r.values[next(iter(r.values))][..., 0], TAU_CAP)
         steps += r.timings["steps"]
@@ -157,7 +158,7 @@ def decaying(cfg):
     return optax.exponential_decay(cfg["learning_rate"], 1, cfg["decay"], end_value=cfg["end"])
 
 
-def mc_adam(P, key, start, budget, cfg, coarse_to_fine=None, sigma_t=None):
+def mc_adam(P, key, start, budget, cfg, coarse_to_fine=None, sigma_t=None, tv_weight=0.0):
     """MC + Adam with the decorrelated adjoint (``integrators.mc_adjoint``) and a decaying rate."""
     from integrators.mc_adjoint import decorrelated
     from optical_models.fitting import fit as F
@@ -169,7 +170,7 @@ def mc_adam(P, key, start, budget, cfg, coarse_to_fine=None, sigma_t=None):
     r = F.fit(scene, list(P.targets), P.sensors, params={key: None}, model=model, optimiser="adam",
               max_steps=100000, spp=cfg["spp"], learning_rate=decaying(cfg), time_budget_s=budget,
               coarse_to_fine=coarse_to_fine, render_full_grid=bool(coarse_to_fine), progress=False,
-              seed=7, eval_spp=16)
+              seed=7, eval_spp=16, tv_weight=tv_weight)
     return r.values[next(iter(r.values))][..., 0], time.perf_counter() - t, r
 
 
@@ -193,9 +194,9 @@ def multiple_scattering(om, mi, dr, vol):
     grid, gwall, rounds, steps, solves, snapshots = grid_fit(P, flat, TOTAL_S)
     rows = [P.row(problem, "%s S%d" % (GRID_MODEL, GRID_PARAMS["order"]),
                   "optimistix lbfgs from the flat start, in rounds of %d steps with the %d^3 S4 solve held between "
-                  "rounds (%d solves), %s then 32^3, %d spp" % (
+                  "rounds (%d solves), %s then 32^3, %d spp, TV %g" % (
                       ROUND_STEPS, GRID_PARAMS["resolution"], solves, "-".join("%d^3" % n for n in GRID_LEVELS),
-                      GRID_SPP),
+                      GRID_SPP, TV_WEIGHT),
                   grid, P.albedo, gwall, vol.data, steps=steps, rounds=rounds,
                   held_out_psnr_own_model_db=grid_own_score(P, grid), target_s=P.target_s)]
     cold, cwall, r = mc_cold(P, TOTAL_S)
@@ -205,12 +206,12 @@ def multiple_scattering(om, mi, dr, vol):
     rows.append(P.row(problem, "prbvolpath (heterogeneous)", "Mitsuba tutorial: mi.ad.Adam lr %g, upsample "
                       "8-16-32" % TUTORIAL_LR, base, P.albedo, twall, vol.data, steps=iters))
     t_start, start = max((s for s in snapshots if s[0] <= WARM_GRID_S), key=lambda s: s[0], default=snapshots[0])
-    warm, mwall, r = mc_adam(P, "sigma_t", start, max(TOTAL_S - t_start, 1), REFINE)
+    warm, mwall, r = mc_adam(P, "sigma_t", start, max(TOTAL_S - t_start, 1), REFINE, tv_weight=TV_WEIGHT)
     rows.append(P.row(problem, "%s S4, then dvr_multiple_mc" % GRID_MODEL,
                       "the grid fit above as it stood at %.0f s, then optimistix adam on log(sigma_t): decorrelated "
-                      "adjoint (mc_adjoint), lr %g decaying x%g per step to %g, %d spp, majorant margin %g"
+                      "adjoint (mc_adjoint), lr %g decaying x%g per step to %g, %d spp, majorant margin %g, TV %g"
                       % (t_start, REFINE["learning_rate"], REFINE["decay"], REFINE["end"], REFINE["spp"],
-                         REFINE["majorant_margin"]), warm, P.albedo, t_start + mwall, vol.data, fit=r,
+                         REFINE["majorant_margin"], TV_WEIGHT), warm, P.albedo, t_start + mwall, vol.data, fit=r,
                       grid_stage_s=t_start, mc_stage_s=mwall))
     return rows
 
