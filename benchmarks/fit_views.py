@@ -36,7 +36,7 @@ SIZE = 32
 VIEWS = (8, 16, 32, 64)
 ORBIT_VIEWS = (8, 64) # the one-circle orbit, for comparison
 TV_WEIGHTS = (0.0, 1e-5, 1e-4)   # a pilot at 8 views: 1e-6 and 1e-3 scored below 1e-5 and 1e-4
-STEPS = 60            # L-BFGS steps per coarse-to-fine level (3 levels; 20 leave every fit near 43 dB on its own views)
+STEPS = 60            # L-BFGS steps per level, 3 levels (at 20 every fit stops near 43 dB on its own views)
 BUDGET_S = 600        # cap on one fit's wall time
 HELD_OUT = 8          # held_out_view(8): elevation 50 degrees, azimuth 22.5 degrees, for every N
 
@@ -131,12 +131,14 @@ def report(rows, a, total_s, load0):
     for r in rows:
         print("%-10s %5d %8.0e %9.3f %9.2f %9.2f %7.1f %6d %6.1f%s" % (
             r["layout"], r["views"], r["tv_weight"], r["rel_volume_error"], r["held_out_psnr_db"],
-            r["train_psnr_db"], r["wall_s"], r["steps"], r["held_out_nearest_line_deg"], "  <- chosen" if r["chosen"] else ""))
+            r["train_psnr_db"], r["wall_s"], r["steps"], r["held_out_nearest_line_deg"],
+            "  <- chosen" if r["chosen"] else ""))
     write_results(a.name, {
         "note": "smoke extinction 32^3 under %s with emission 0.5 (noise-free, deterministic renders), %d^2 images, "
                 "1 spp; L-BFGS from tau = 4 (0.1 peak), coarse to fine 8-16-32, <= %d steps per level, <= %g s "
                 "per fit; TV weight chosen per (layout, views) by the PSNR of held_out_view(%d); wall times "
-                "include compilation; 2 shared CPU cores, llvm_ad_rgb" % (MODEL, SIZE, a.steps, a.budget, HELD_OUT),
+                "include compilation; 2 shared CPU cores, llvm_ad_rgb"
+                % (MODEL, SIZE, a.steps, a.budget, HELD_OUT),
         "command": "python -m benchmarks.fit_views " + " ".join(sys.argv[1:]),
         "loadavg_start": load0, "total_s": total_s, "rows": rows})
     chart(rows, a.name)
@@ -144,11 +146,12 @@ def report(rows, a, total_s, load0):
 
 def chart(rows, name):
     fig, (a, b) = subplots(1, 2, figsize=(12, 4.5))
-    colours = dict(zip(sorted({r["tv_weight"] for r in rows}), ("tab:blue", "tab:orange", "tab:green", "tab:red",
-                                                                  "tab:purple", "tab:brown")))
+    colours = dict(zip(sorted({r["tv_weight"] for r in rows}),
+                       ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")))
     for layout, style, marker in (("hemisphere", "-", "o"), ("orbit", "--", "s")):
         for tv, colour in colours.items():
-            line = sorted((r for r in rows if r["layout"] == layout and r["tv_weight"] == tv), key=lambda r: r["views"])
+            line = sorted((r for r in rows if r["layout"] == layout and r["tv_weight"] == tv),
+                          key=lambda r: r["views"])
             if not line:
                 continue
             for ax, field in ((a, "rel_volume_error"), (b, "held_out_psnr_db")):
