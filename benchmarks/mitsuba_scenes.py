@@ -13,6 +13,11 @@ mi.render + dr.sync_thread).
     ratio·sqrt(t_ours / t_volpath) (``ratio_time_matched``) corrects what calibration left of the
                   time difference, with the variance of a render in 1/spp (both times are printed).
 
+Per first-hit shape of each pixel's centre ray (shapes in scene order, "none" for misses): the pixels'
+count (``pixels_by_shape``) and each integrator's share of the image's summed per-pixel variance
+(``variance_share_by_shape``), so that the noise in the pixels that see the medium and in those that
+do not can be compared side by side.
+
 The scenes written for volpathmis (RGB extinction) also get volpathmis as a second baseline.
 Every scene runs in its own subprocess (the JIT hang of Mitsuba #1533).
 
@@ -69,14 +74,29 @@ def measure(name, budget, seeds, res):
             img, t = _timed(mi, dr, scene, integrator, spp[n], 1000 + k)
             imgs[n].append(img)
             times[n].append(t)
-    out = {}
+    out, shape = {}, first_hit_shapes(mi, scene, res)
     for n in names:
         a = np.stack(imgs[n])
+        var = a.var(0, ddof=1).mean(-1)
         out[n] = {"spp": spp[n], "time_s": float(np.median(times[n])), "times_s": times[n],
-                  "calibration_time_s": t_cal[n], "noise_rmse": float(np.sqrt(a.var(0, ddof=1).mean())),
-                  "image_mean": float(a.mean())}
+                  "calibration_time_s": t_cal[n], "noise_rmse": float(np.sqrt(var.mean())),
+                  "image_mean": float(a.mean()),
+                  "variance_share_by_shape": {k: float(var[shape == k].sum() / var.sum()) for k in set(shape.ravel())}}
     return {"scene": name, "reference_integrator": suite.reference_integrator(name), "nested_params": params,
-            "integrators": out}
+            "pixels_by_shape": {k: int((shape == k).sum()) for k in set(shape.ravel())}, "integrators": out}
+
+
+def first_hit_shapes(mi, scene, res):
+    """[res, res] labels "<index>:<BSDF>[+medium]" of the shape each pixel's centre ray hits first ("none": a miss)."""
+    y, x = np.mgrid[0:res, 0:res]
+    pos = mi.Point2f(((x + 0.5) / res).ravel(), ((y + 0.5) / res).ravel())
+    ray, _ = scene.sensors()[0].sample_ray(0.0, 0.0, pos, mi.Point2f(0.5))
+    si = scene.ray_intersect(ray)
+    label = np.full(res * res, "none", dtype=object)
+    for k, sh in enumerate(scene.shapes()):
+        hit = np.array(si.is_valid() & (si.shape == mi.ShapePtr(sh)))
+        label[hit] = "%d:%s%s" % (k, str(sh.bsdf()).split("[")[0], "+medium" if sh.interior_medium() else "")
+    return label.reshape(res, res)
 
 
 def _run_one(name, args):
