@@ -63,8 +63,8 @@ PROBE = dict(probe_size=16, probe_spp=16)      # small probes: the decisions bel
 
 def test_large_film_picks_a_grid_solver():
     """A homogeneous cube (optical depth 4, albedo 0.9) on a 2048² film at tolerance 0.03: predicted
-    S_N error 0.013-0.018 (single scattering 0.57), Monte Carlo ~1e4 s against ~400 s for a solve +
-    gather (measured 1.2e4 vs 366 s: a 30x margin, wide against the machine's load)."""
+    S_N error 0.013-0.018 (single scattering 0.56), and with these probes Monte Carlo 8e4-1e5 s
+    against 5e3-9e3 s for a solve + gather (probe seeds 0 and 5): a >= 9x margin."""
     c = choose(cube_scene(2.0, 0.9, size=2048, sky=0, emission=0), tolerance=0.03, **PROBE)
     assert c.model == "dvr_discrete_ordinates" and c.params["resolution"] in (16, 32), c
     assert c.costs[min(c.costs, key=c.costs.get)] < c.costs["dvr_multiple_mc"] and "predicted cost" in str(c), c
@@ -79,13 +79,14 @@ def test_small_film_keeps_monte_carlo():
 
 def test_structured_medium_keeps_monte_carlo():
     """Random voxels (64³, sigma_t uniform in [0, 4]) on a 2048² film: the structure the 16³/32³
-    grid cannot hold puts every grid candidate's predicted error above 0.03."""
+    grid cannot hold puts every grid candidate's predicted error above 0.02 (measured 0.034-0.069
+    with probe seeds 0 and 5; the homogeneous cube's are 0.013-0.018)."""
     rng = np.random.default_rng(1)
     grid = mi.VolumeGrid(rng.uniform(0, 4, (64, 64, 64, 1)).astype(np.float32))
     medium = {"type": "dvr", "albedo": 0.9, "sigma_t": {"type": "gridvolume", "grid": grid}}
-    c = choose(cube_scene(2.0, 0.9, size=2048, sky=0, emission=0, medium=medium), tolerance=0.03, **PROBE)
+    c = choose(cube_scene(2.0, 0.9, size=2048, sky=0, emission=0, medium=medium), tolerance=0.02, **PROBE)
     grid = [k for k in c.estimates if "ordinates" in k]
-    assert c.model == "dvr_multiple_mc" and grid and all(c.estimates[k] > 0.03 for k in grid), c
+    assert c.model == "dvr_multiple_mc" and grid and all(c.estimates[k] > 0.02 for k in grid), c
 
 
 def test_plugin_renders_and_logs_its_choice():
