@@ -19,6 +19,10 @@ few thicknesses). MCML is the exception: its light diffuses sideways, and with 3
 the grid's side faces (vacuum) leak multiply scattered light that an infinite slab keeps: S8 at
 nz 8 (with delta-M; measured with this module's run_config): diffuse R -7.5 / -2.7 / -2.2% at widths 8 / 24 / 64 thicknesses (7 lateral
 voxels at width 8: -3.7%), total T -1.8 / -1.0 / -0.9%; so MCML uses width 64.
+The thick case uses 5 lateral voxels: with 3 its S8 R(mu=1) at nz 64 was -2.6% at width 8 and
+-2.3% at width 32, with 5 +1.2% (R(mu=0.1) -3.1 -> -1.6%; measured when the exponential
+first-collision closure came in, the --sensitivity rows repeat it): the side columns next to the
+vacuum side faces bias the centre column, and widening the slab does not remove that.
 ``--sensitivity`` measures the result's dependence on width and lateral voxels.
 The medium is the project's ``dvr`` medium with constant coefficients (the grid solvers fail on
 Mitsuba's ``homogeneous`` medium at commits 922de90 and b90991a: grid resampling cannot shape its width-1
@@ -45,7 +49,7 @@ import numpy as np
 from benchmarks.common import panel_row, save_chart, write_results
 from optical_models.app import bench
 
-LATERAL = 3
+LATERAL = {"thin": 3, "thick": 5, "mcml": 3}   # lateral voxels per case (below)
 CASES = {
     "thin": dict(tau0=1 / 32, albedo=0.2, g=0.0, mu0=0.1, width=40.0, nz=(4, 16), step=0.0),
     "thick": dict(tau0=32.0, albedo=1.0, g=0.0, mu0=0.1, width=8.0, nz=(32, 64, 128), step=0.25),
@@ -66,9 +70,10 @@ SERIES = [("zonal", "dvr_zonal", {}, ALL),
           ("P1", "dvr_pn", {"order": 1}, ALL),
           ("P3", "dvr_pn", {"order": 3}, ALL)]
 # (case, series label, [(width, lateral)]) at the case's second nz, last measurement only
-# (thick: P1, whose solves converge; S_N stops at 200 source iterations there)
+# (thick: S8, whose error at nz 64 depends on the lateral voxels, not the width: R(mu=1) -2.6% with 3
+# lateral voxels at width 8, -2.3% at width 32, +1.2% with 5; the vacuum side faces of the finite grid)
 SENSITIVITY = [("thin", "S4", [(24.0, 3), (40.0, 3), (80.0, 3), (40.0, 9)]),
-               ("thick", "P1", [(4.0, 3), (8.0, 3), (16.0, 3), (8.0, 5)]),
+               ("thick", "S8", [(8.0, 3), (32.0, 3), (8.0, 5), (8.0, 7)]),
                ("mcml", "S8", [(8.0, 3), (24.0, 3), (64.0, 3), (8.0, 7)])]
 TIMING = ("cold_s: the first measurement of a configuration (compilation, tables, solve); warm_s: the "
           "other measurements (the harness rebuilds the scene: grid resampling + solve + render, compile "
@@ -106,9 +111,10 @@ def measurements(case):
             ("total T", slab.MCML["total_transmittance"], flux("bottom"))]
 
 
-def integrator(case, model, params, nz=None, lateral=LATERAL):
+def integrator(case, model, params, nz=None, lateral=None):
     import mitsuba as mi
     d = dict(type=model, **params)
+    lateral = lateral or LATERAL[case]
     if nz is not None:
         d["resolution"] = "%d %d %d" % (lateral, lateral, nz)
     if CASES[case]["step"]:
@@ -127,11 +133,12 @@ def _measure(fn, make, width):
     return v, dt, getattr(integ, "solution", None), sorted({str(w.message)[:200] for w in caught})
 
 
-def run_config(case, model, params, nz, width, lateral=LATERAL, meas=None):
+def run_config(case, model, params, nz, width, lateral=None, meas=None):
     """All measurements of one configuration. The first is rendered cold (its value is kept: the
     renders are deterministic up to pixel jitter); the others, warm, give the times. With a single
     measurement it is rendered twice."""
     meas = meas or measurements(case)
+    lateral = lateral or LATERAL[case]
     make = lambda: integrator(case, model, params, nz, lateral)
     runs = [_measure(fn, make, width) for _, _, fn in (meas if len(meas) > 1 else meas * 2)]
     cold, warm_runs = runs[0][1], runs[1:]
@@ -153,7 +160,7 @@ def run_case(case, log):
     log("== %s: %s" % (case, {k: v for k, v in c.items()}))
     floor = run_config(case, "dvr_single_scatter", {}, None, c["width"], meas=meas)
     log("  single scatter: " + _fmt(floor))
-    out = {"parameters": dict(c, lateral=LATERAL), "published": {q: ref for q, ref, _ in meas},
+    out = {"parameters": dict(c, lateral=LATERAL[case]), "published": {q: ref for q, ref, _ in meas},
            "single_scatter": floor, "series": []}
     for label, model, params, which in SERIES:
         if not plugin_exists(model):

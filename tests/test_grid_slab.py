@@ -92,23 +92,27 @@ def test_disort1_thick_pn_converges_in_vertical_resolution(single_scatter_errors
     assert abs(e64) < 0.20, e64
 
 
-def test_disort1_thick_ordinates_converges_in_vertical_resolution():
-    """S4, mu = 1: the error must shrink by more than 2x when nz doubles 32 -> 64 (measured 3.1x:
-    +23.4% -> +7.4% at b90991a; 3.8x at 922de90)."""
+def test_disort1_thick_ordinates_first_collision_closure():
+    """S8, nz 32 (1 optical depth per cell), mu = 1: measured +1.75% (mu 0.1 / 0.5: -3.0 / -0.03%) with
+    the exponential first-collision closure (solvers.ordinates); +26.9% with the source uniform in each
+    cell (the top cell's first collisions sit in its top 0.1 optical depth). Tolerance 3%."""
     need("dvr_discrete_ordinates")
-    e32 = radiance(grid("dvr_discrete_ordinates", 32, order=4), THICK, 1.0)
-    e64 = radiance(grid("dvr_discrete_ordinates", 64, order=4), THICK, 1.0)
-    assert abs(e64) < 0.5 * abs(e32), (e32, e64)
+    err = radiance(grid("dvr_discrete_ordinates", 32, order=8), THICK, 1.0)
+    assert abs(err) < 0.03, err
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mu", [0.1, 0.5, 1.0])
 def test_disort1_thick_s8_fine(single_scatter_errors, mu):
-    """S8 at nz 128 (0.25 optical depth per cell): measured -2.3/-1.0/-1.6% at mu 0.1/0.5/1 with 200
-    source iterations (922de90), -1.95/+0.10% at mu 0.1/1 converged. Tolerance 4%: the largest of
-    these plus a margin of its own size; single scattering: -35 to -72%."""
+    """S8 at nz 128 (0.25 optical depth per cell), 5 lateral voxels (as benchmarks/grid_slab.py):
+    measured -2.69/-2.37/-2.65% at mu 0.1/0.5/1 with the exponential first-collision closure; with 3
+    lateral voxels -3.43/-3.93/-4.95% (before the closure -1.95/-0.04/+0.12%, where its vertical error
+    cancelled this negative bias). Tolerance 4%; single scattering: -35 to -72%."""
     need("dvr_discrete_ordinates")
-    err = radiance(grid("dvr_discrete_ordinates", 128, order=8), THICK, mu)
+    m, _ = slab.slab_radiance(dict(type="dvr_discrete_ordinates", order=8, resolution="5 5 128",
+                                   step_size=THICK_STEP), *THICK, None, 0.1, mu, spp=1, size=4,
+                              width=THICK_WIDTH, medium=dvr(*THICK))
+    err = m / slab.DISORT1[THICK][mu] - 1
     assert abs(single_scatter_errors["thick"]) > 0.04          # single scattering fails this tolerance
     assert abs(err) < 0.04, (mu, err)
 

@@ -75,8 +75,10 @@ def zonal_ref():
 
 def test_agrees_with_zonal_and_converges_with_order(zonal_ref):
     """Multiple scattering of an isotropic homogeneous 8^3 cube (tau 0.5/voxel, albedo 0.8).
-    Measured |S_N - zonal| max / zonal max: S2 0.135, S4 0.061, S8 0.035; means: S2 -6.2%,
-    S4 -2.0%, S8 -0.5%."""
+    Measured |S_N - zonal| max / zonal max: S2 0.125, S4 0.059, S8 0.033; means: S2 -7.7%,
+    S4 -3.5%, S8 -2.0% (-6.2 / -2.0 / -0.5% before the sweep closed the first-collision source's
+    exponential profile in each cell: zonal, like the old sweep, takes that source uniform in the
+    cell, which puts the mean +2.5% above the grid-converged S8 value; test_grid_convergence_of_the_mean)."""
     m, ms_z = zonal_ref
     ms = {}
     for order in (2, 4, 8):
@@ -84,9 +86,38 @@ def test_agrees_with_zonal_and_converges_with_order(zonal_ref):
         assert s.converged and s.radiance.shape == (order * (order + 2), 8, 8, 8, 1)
         ms[order] = np.asarray(s.scatter - s.direct)
     err = {k: np.abs(v - ms_z).max() / ms_z.max() for k, v in ms.items()}
-    assert err[8] < 0.045 and abs(ms[8].mean() / ms_z.mean() - 1) < 0.015
+    assert err[8] < 0.045 and abs(ms[8].mean() / ms_z.mean() - 1) < 0.03
     assert err[8] < err[4] < err[2]
     assert np.abs(ms[4] - ms[8]).max() < np.abs(ms[2] - ms[8]).max()
+
+
+def test_grid_convergence_of_the_mean():
+    """The cube of test_agrees_with_zonal... (side 8, sigma_t 0.5, albedo 0.8) at 8^3 and 16^3 voxels:
+    S8's mean multiple scattering per volume, measured 0.011282 / 0.011282 (24^3: 0.011229) with the
+    exponential first-collision closure; with the source uniform in each cell 0.011508 / 0.011377
+    (24^3: 0.011277), the 8^3 value 1.2% above the 16^3 one. Tolerance 0.5%."""
+    means = []
+    for n in (8, 16):
+        m = grid.GridMedium(np.full((n, n, n), 0.5), 0.8, 0.0, (8.0 / n,) * 3)
+        s = ordinates.solve_ordinates(m, LIGHT, order=8)
+        means.append(float(np.asarray(s.scatter - s.direct).mean()))
+    assert abs(means[0] / means[1] - 1) < 0.005, means
+
+
+def test_exponential_closure_is_exact_in_1d():
+    """beta against the 1D transport of a source e^(lam·u) across a cell (midpoint quadrature of the
+    exact solution, 20000 points): psi_cell = θ·psi_out + beta·q/tau with no inflow; beta = 0 for a
+    uniform source."""
+    for x, lam in ((0.5, -5.0), (0.5, 5.0), (3.0, -3.0), (0.05, 2.0), (2.0, 0.0), (1.0, -1.0)):
+        t = (np.arange(20000) + 0.5) / 20000
+        w = np.exp(lam * t) / np.mean(np.exp(lam * t))                       # cell average 1
+        # psi(t)·tau/q = x ∫_0^t w(t') e^{-x (t - t')} dt'
+        psi = x * np.exp(-x * t) * np.cumsum(w * np.exp(x * t)) / 20000
+        out = x * np.mean(w * np.exp(-x * (1 - t)))
+        theta = float(ordinates._theta(jnp.float32(x)))
+        beta = float(ordinates.exponential_closure(jnp.float32(x), jnp.float32(lam)))
+        assert abs(psi.mean() - (theta * out + beta)) < 2e-3 * max(psi.mean(), 1e-3), (x, lam, beta)
+    assert abs(float(ordinates.exponential_closure(jnp.float32(0.7), jnp.float32(0.0)))) < 1e-6
 
 
 def test_hg_zero_equals_isotropic():

@@ -25,7 +25,13 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
 * Sweep: cell balance with a tau-weighted diamond closure per axis,
   psi_cell = θ psi_out + (1-θ) psi_in, θ(x) = (1 - (1-e^-x)/x)/(1 - e^-x), x = tau·Δ_a/|Ω_a|
   (exact in 1D for a constant source; diamond in vacuum, step for opaque cells), negative
-  outflows set to 0 (fix-up).  Cells are visited in wavefronts ix+iy+iz = const (in each
+  outflows set to 0 (fix-up).  The lights' first-collision source is not constant in a cell: it
+  falls as the beam does, e^-(slope_a) per cell along each axis (``first_collision_slopes``, from
+  the uncollided fluence of neighbour cells), and its share of the closure gets the 1D-exact term
+  psi_cell = θ psi_out + (1-θ) psi_in + beta·q_1/tau (``exponential_closure``).  Measured (DISORT 1
+  thick slab, tau0 32, mu0 0.1, S8, R(mu=1); benchmarks/grid_slab.py): +26.9% / +10.8% at nz 32 / 64
+  with the source uniform in the cell (the top cell's source sits in its top 0.1 optical depth, so its
+  light was kept in the slab instead of escaping) -> +1.8% / -2.6%; MCML S8 R -1.4% -> -1.3% (nz 8).  Cells are visited in wavefronts ix+iy+iz = const (in each
   direction's upwind order) by ``jax.lax.scan``, all directions vectorised.  Vacuum boundaries:
   no collided radiance enters the grid.
 * The fixed point psi = T(psi), T(psi) = Sweep(C·tau + q1 + a·tau·P psi), solved by
@@ -155,13 +161,41 @@ def _theta(x):
     return jnp.where(small, 0.5 + x / 12.0, (1.0 - grid.phi1(xs)) / -jnp.expm1(-xs))
 
 
-def _sweep_one(q, sig, idx, up, c):
-    """One direction: q [N, C] source, sig [N, C], c [3] = |Ω_a|/Δ_a; returns psi, outflows [3, N, C]."""
+def _exprel(z):
+    """(e^z - 1)/z, 1 at 0."""
+    small = jnp.abs(z) < 1e-3
+    zs = jnp.where(small, 1.0, z)
+    return jnp.where(small, 1.0 + z / 2.0, jnp.expm1(zs) / zs)
+
+
+def exponential_closure(x, lam):
+    """beta of the cell closure psi_cell = θ·psi_out + (1-θ)·psi_in + beta·q/tau for a source
+    q·e^(lam·u)/exprel(lam) across the cell (u = 0 upwind .. 1 downwind; cell average q), x = tau·Δ/|Ω_a|
+    the cell's optical thickness along the ordinate. Exact in 1D: with no inflow psi_out = x·R·q/tau
+    and psi_cell = (1 - R)·q/tau, R = (e^lam - e^-x)/((lam + x)·exprel(lam)), so beta = 1 - R - θ·x·R
+    (0 for a uniform source, lam = 0)."""
+    s = lam + x
+    small = jnp.abs(s) < 1e-3
+    ss = jnp.where(small, 1.0, s)
+    ratio = jnp.where(small, jnp.exp(-x) * (1.0 + s / 2.0), (jnp.exp(lam) - jnp.exp(-x)) / ss)
+    R = ratio / _exprel(lam)
+    return 1.0 - R - _theta(x) * x * R
+
+
+def _sweep_one(q, sig, idx, up, c, qf, slope, sign):
+    """One direction: q [N, C] source, sig [N, C], c [3] = |Ω_a|/Δ_a, sign [3] of Ω; qf [N, C] the part
+    of q that varies as e^(-slope_a·i_a) across the cells (slope [3, N, C], i_a the cell coordinate
+    along axis a: the lights' first-collision source), closed by ``exponential_closure``;
+    returns psi, outflows [3, N, C]."""
     n, nc = q.shape
     pad = jnp.zeros((2, nc), q.dtype)
     q = jnp.concatenate([q, pad])
     sig = jnp.concatenate([sig, pad])
-    th = _theta(sig[None] / c[:, None, None])                       # [3, N+2, C]
+    x = sig[None] / c[:, None, None]                                # [3, N+2, C]
+    th = _theta(x)
+    rf = jnp.concatenate([jnp.where(sig[:n] > 0, qf / jnp.where(sig[:n] > 0, sig[:n], 1.0), 0.0), pad])
+    lam = jnp.clip(-sign[:, None, None] * jnp.concatenate([slope, jnp.zeros((3, 2, nc), q.dtype)], 1), -30.0, 30.0)
+    beta = exponential_closure(x, lam) * rf[None]                   # [3, N+2, C]: beta·qf/tau
 
     def step(carry, s):
         psi, out = carry
@@ -169,8 +203,9 @@ def _sweep_one(q, sig, idx, up, c):
         inflow = jnp.stack([out[a, up[a, s]] for a in range(3)])      # [3, M, C]
         t = th[:, cells]
         ca = c[:, None, None] / t
-        val = (q[cells] + jnp.sum(ca * inflow, 0)) / (sig[cells] + jnp.sum(ca, 0))
-        o = jnp.maximum((val[None] - (1 - t) * inflow) / t, 0.0)
+        b = beta[:, cells]
+        val = (q[cells] + jnp.sum(ca * (inflow + b), 0)) / (sig[cells] + jnp.sum(ca, 0))
+        o = jnp.maximum((val[None] - (1 - t) * inflow - b) / t, 0.0)
         return (psi.at[cells].set(val), out.at[:, cells].set(o)), None
 
     init = (jnp.zeros((n + 2, nc), q.dtype), jnp.zeros((3, n + 2, nc), q.dtype))
@@ -179,9 +214,20 @@ def _sweep_one(q, sig, idx, up, c):
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
-def _sweep(shape, q, sig, idx, up, c):
-    """All directions: q [K, N, C] -> psi [K, N, C], outflows [K, 3, N, C]."""
-    return jax.vmap(_sweep_one, in_axes=(0, None, 0, 0, 0))(q, sig, idx, up, c)
+def _sweep(shape, q, sig, idx, up, c, qf, slope, sign):
+    """All directions: q, qf [K, N, C] -> psi [K, N, C], outflows [K, 3, N, C] (``_sweep_one``)."""
+    return jax.vmap(_sweep_one, in_axes=(0, None, 0, 0, 0, 0, None, 0))(q, sig, idx, up, c, qf, slope, sign)
+
+
+def first_collision_slopes(phi, shape):
+    """Decay of the uncollided fluence phi [z, y, x, C] per cell along each axis, -Δ_a ∂ln phi/∂x_a
+    [3 (x, y, z), N, C] (central differences of ln phi between neighbour cells, one-sided at the grid's
+    faces; exact for the exponential of a beam, e^-tau_a per cell of optical depth tau_a along its
+    path): the profile of the first-collision source inside each cell, closed by ``exponential_closure``."""
+    nc = phi.shape[-1]
+    lp = jnp.log(jnp.maximum(phi, jnp.maximum(1e-30 * jnp.max(phi), 1e-37)))
+    out = [-jnp.gradient(lp, axis=ax) if shape[ax] > 1 else jnp.zeros_like(lp) for ax in (2, 1, 0)]
+    return jnp.stack(out).reshape(3, -1, nc)
 
 
 def _transmittances(medium, dirs):
@@ -194,7 +240,7 @@ def _transmittances(medium, dirs):
 def _spectral_radius(transport, args, like, steps=PROBE):
     """||K x|| / ||x|| after ``steps`` power iterations from a flat x, K x = Sweep(a·tau·P x) (no source):
     the asymptotic error reduction per source iteration (measured within 2% of it after 4 steps)."""
-    args = (jnp.zeros_like(args[0]),) + tuple(args[1:])
+    args = (jnp.zeros_like(args[0]),) + tuple(args[1:7]) + (jnp.zeros_like(args[7]),) + tuple(args[8:])
     x = jnp.ones_like(like) / np.sqrt(like.size)
     lam = 0.0
     for _ in range(steps):
@@ -214,10 +260,12 @@ def _spectral_radius(transport, args, like, steps=PROBE):
 # (source iteration's change criterion stops early when rho -> 1: its error is ~ change/(1 - rho)).
 @functools.lru_cache(maxsize=8)
 def _transport(shape):
-    """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, a·tau, P, tau, idx, up, c): one source iteration."""
+    """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, a·tau, P, tau, idx, up, c, qf, slope, sign): one
+    source iteration (qf: the part of q0 with the exponential closure, ``_sweep_one``)."""
     def T(psi, args):
-        q0, scat, P, sig, idx, up, c = args
-        return _sweep(shape, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), sig, idx, up, c)[0]
+        q0, scat, P, sig, idx, up, c, qf, slope, sign = args
+        return _sweep(shape, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), sig, idx, up, c, qf, slope,
+                      sign)[0]
     return T
 
 
@@ -285,6 +333,8 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     for d, phi in direct.components:
         lobe = _normalised_lobe(phase, dirs, wts, jnp.reshape(d, (-1, 3)))       # [K, 1 or N]
         q1 = q1 + lobe[..., None] * phi[None]
+    qf = scat[None] * q1
+    slope = first_collision_slopes(direct.fluence, shape)
     phi_sky = jnp.zeros((n, nc), jnp.float32)
     sky_rad = 0.0
     if sky is not None:
@@ -305,12 +355,13 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     outmask = np.stack([t[2] for t in tabs])                                        # [K, 3, N]
     sp = np.asarray(medium.spacing)
     c = jnp.asarray(np.abs(dirs) / sp[None, :], jnp.float32)
+    sign = jnp.asarray(np.sign(dirs), jnp.float32)
 
     transport = _transport(shape)
-    args = (q0, scat, P, sig, idx, up, c)
+    args = (q0, scat, P, sig, idx, up, c, qf, slope, sign)
     # forward solve on constants; the implicit adjoint of the last fixed-point step carries gradients
     cst = tuple(jax.lax.stop_gradient(v) for v in args)
-    psi = _sweep(shape, cst[0], sig, idx, up, c)[0]
+    psi = _sweep(shape, *cst[:1], sig, idx, up, c, *cst[7:])[0]
     scale = jnp.max(jnp.abs(psi)) + 1e-30
     rho = None
     if method == "auto":
@@ -332,7 +383,7 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
             psi = optx.fixed_point(transport, solver, psi, args, max_steps=1, throw=False, adjoint=adj).value
             steps = steps + 1
     q = q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi)
-    nxt, faces = _sweep(shape, q, sig, idx, up, c)
+    nxt, faces = _sweep(shape, q, sig, idx, up, c, qf, slope, sign)
     residual = jnp.max(jnp.abs(nxt - psi)) / jnp.maximum(jnp.max(jnp.abs(nxt)), 1e-30)
     if ok is None:
         ok = residual <= tol
