@@ -150,7 +150,7 @@ def step_cost(om, mi, dr, problem, setting, steps, cg):
 
 
 def chart(rows):
-    fig, axes = subplots(1, 2, figsize=(10, 3.8))
+    fig, axes = subplots(1, 2, figsize=(13, 6))
     for setting, style in (("before", "o--"), ("after-qr", "^:"), ("after", "s-")):
         for solve in sorted({r["linear_solve"] for r in rows if r["setting"] == setting}):
             sel = sorted((r for r in rows if r["setting"] == setting and r["linear_solve"] == solve),
@@ -166,8 +166,9 @@ def chart(rows):
         ax.set_yscale("log")
         ax.set_xlabel("unknowns")
         ax.set_ylabel(label)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2)
     fig.suptitle("Gauss-Newton (LM) step cost, %d views %d^2 %d spp, dvr_emission_absorption" % (VIEWS, SIZE, SPP))
+    fig.tight_layout()
     return fig
 
 
