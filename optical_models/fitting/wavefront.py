@@ -58,6 +58,8 @@ class Wavefront:
                 and integ.render_backward.__qualname__ == "RBIntegrator.render_backward"
                 and integ.render.__qualname__ == "ADIntegrator.render" and integ.sample is DVRIntegrator.sample):
             return False
+        if not renderer.spp and len({s.sampler().sample_count() for s in renderer.sensors}) > 1:
+            return False        # views of different spp: lanes per view differ
         for s in renderer.sensors:
             f = s.film()
             if (not f.rfilter().is_box_filter() or f.sample_border() or mi.has_flag(f.flags(), mi.FilmFlags.Alpha)
