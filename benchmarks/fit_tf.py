@@ -14,7 +14,8 @@ Per case: the held-out view's PSNR (a view between two training ones, higher up)
 recovered TF's error as the relative RMS of tau(f) and of the source C(f) tau(f) over the
 volume's voxels (the values the views can see; emission where tau = 0 is invisible), the
 largest error of a tau control value relative to the preset's largest tau, and the wall time of
-the ``fit()`` call (scene set-up, compilation and every render included; targets excluded).
+the ``fit()`` call (scene set-up, compilation and every render included; targets excluded) with
+its process CPU time (all threads; on a shared machine the wall time is inflated by the load).
 Each volume runs in its own process (Mitsuba #1533). Target: every held-out PSNR >= 40 dB,
 median wall time <= 120 s. Writes benchmarks/results/fit_tf.json and benchmarks/charts/fit_tf.png.
 """
@@ -89,14 +90,14 @@ def run_volume(name, starts):
     for start in starts:
         tau0, em0 = start_values(start, len(tf.x))
         load = os.getloadavg()[0]
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         r = F.fit(scene_of(), list(targets), sensors, params={"tf.tau": tau0, "tf.emission": em0},
                   held_out=(held, held_target), progress=False)
-        wall = time.perf_counter() - t
+        wall, cpu = time.perf_counter() - t, time.process_time() - cpu
         tau, em = (np.asarray(r.values[k], np.float64) for k in keys)
         rows.append(dict({"volume": name, "start": start, "control_points": len(tf.x), "optimiser": r.optimiser,
                           "held_out_psnr_db": r.held_out["psnr_db"], "train_psnr_db": r.train_psnr,
-                          "wall_s": wall, "setup_s": r.timings["setup_s"], "optimise_s": r.timings["optimise_s"],
+                          "wall_s": wall, "cpu_s": cpu, "setup_s": r.timings["setup_s"], "optimise_s": r.timings["optimise_s"],
                           "first_step_s": r.timings["first_step_s"], "steps": r.timings["steps"],
                           "renders": r.timings["renders"], "loss_initial": r.initial_loss,
                           "loss_final": r.final_loss, "levels": [lv[keys[0]][0] for lv in r.levels],
@@ -145,9 +146,10 @@ def main(argv=None):
                              cwd=ROOT, capture_output=True, text=True, check=True).stdout
         rows += json.loads(next(line for line in out.splitlines() if line.startswith("RESULT "))[7:])
         for r in rows[-len(args.starts):]:
-            print("%-14s %-9s held-out %7.2f dB  tau err %.2e  source err %.2e  %6.1f s  %2d steps  load %.1f"
-                  % (r["volume"], r["start"], r["held_out_psnr_db"], r["tau_rel_rms"], r["source_rel_rms"],
-                     r["wall_s"], r["steps"], r["loadavg_1min_before"]), flush=True)
+            print("%-14s %-9s held-out %7.2f dB  tau err %.2e  source err %.2e  %6.1f s (cpu %6.1f s)  %2d steps"
+                  "  load %.1f" % (r["volume"], r["start"], r["held_out_psnr_db"], r["tau_rel_rms"],
+                                   r["source_rel_rms"], r["wall_s"], r["cpu_s"], r["steps"],
+                                   r["loadavg_1min_before"]), flush=True)
     median = float(np.median([r["wall_s"] for r in rows]))
     worst = min(r["held_out_psnr_db"] for r in rows)
     print("worst held-out PSNR %.2f dB (target >= %g), median wall time %.1f s (target <= %g)"
@@ -155,6 +157,7 @@ def main(argv=None):
     path = write_results("fit_tf", {"loadavg_start": load_start, "size": SIZE, "views": VIEWS, "spp": SPP,
                                     "model": "dvr_emission_absorption", "starts": list(args.starts),
                                     "worst_held_out_psnr_db": worst, "median_wall_s": median,
+                                    "median_cpu_s": float(np.median([r["cpu_s"] for r in rows])),
                                     "target_psnr_db": TARGET_PSNR_DB, "target_median_wall_s": TARGET_MEDIAN_S,
                                     "cases": rows})
     print("wrote", path, chart(rows))

@@ -38,11 +38,12 @@ def scene_of(vol, tau=TAU, emission=EMISSION):
 
 def test_generic_start_recovers_the_transfer_function():
     """From tau = 1, emission = 0.5 (optical depth ~45 across the volume; loss 0.055), measured at
-    the commit that added this test (load ~10 on 2 cores): the staged fit reached a held-out PSNR of
-    128.9 dB in 15 steps (25 s, levels of 2, 3 and 4 control points), every tau and every emission
-    seen by the views within 1e-5. Plain Levenberg-Marquardt (``optimiser='lm'``, today's default
-    before this fit) from the same start: 76.2 dB after 30 steps (177 s), tau off by up to 1.5%.
-    The bounds (1e-3 relative, 60 dB) are far above the first's floor and far below the second."""
+    the commit that added this test (load ~7 on 2 cores): the staged fit reached a held-out PSNR of
+    128.8 dB in 11 steps (3.4 s; grey tau at 2, 3 and 4 control points, then RGB tau), the
+    background's tau 1.7e-7, every other tau within 3.6e-5 and every emission within 4.4e-5 (relative).
+    Plain Levenberg-Marquardt (``optimiser='lm'``, fit's default for 24 unknowns before ``tf``) from
+    the same start: 76.2 dB after 30 steps (177 s at load ~12), tau off by up to 1.5%.
+    The bounds (1e-3 relative, 60 dB) are far above the first's floor and below the second."""
     vol = tiny_volume()
     sensors = V.orbit_sensors(vol, V.orbit_views(4), SIZE, SIZE, 1)
     held = V.orbit_sensors(vol, V.held_out_view(4), SIZE, SIZE, 1)[0]
@@ -52,7 +53,7 @@ def test_generic_start_recovers_the_transfer_function():
     r = F.fit(scene_of(vol), targets, sensors, params={"tf.tau": 1.0, "tf.emission": 0.5},
               held_out=(held, held_target), progress=False)
     assert r.optimiser == "tf"                       # chosen without being asked for
-    assert [lv[next(iter(lv))][0] for lv in r.levels] == [2, 3, 4]
+    assert [lv[next(iter(lv))][0] for lv in r.levels] == [2, 3, 4, 4]   # grey tau at 2, 3, 4 points, then RGB tau
     assert r.final_loss < 1e-6 * r.initial_loss
     tau_key, em_key = (F.resolve_keys(mi.traverse(truth), [n])[0] for n in ("tf.tau", "tf.emission"))
     tau, em = r.values[tau_key], r.values[em_key]

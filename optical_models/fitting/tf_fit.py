@@ -19,11 +19,18 @@ channel's pixels depend only on that channel's tau and C, so the three channels 
 independent problems sharing every render: one JVP with tangent phi_j in all three channels gives
 three Jacobian columns, and each channel accepts or rejects its own steps and damping.
 
+Opacity is separated from colour: tau is first fitted grey (one tau shared by the three channels,
+their residuals stacked), the emission in RGB; each channel's own tau is freed only at the end,
+from the grey fit. Fitted alone, a channel whose emission is bright where tau is small can settle
+in the optically thin limit, where the image depends on the product C tau alone (hydrogen_atom's
+blue channel went to tau ~1e-4 and C ~100 everywhere, 36 dB); the grey stage ties it to the
+channels that see the absorption.
+
 Stages (``TFRun.fit``):
 
-1. **Scale search** (the robust first stage): the start's tau, at the coarsest control points,
-   scaled so that the optical depth across the volume is each of ``DEPTHS`` (and the start
-   itself), the emission solved for each; every channel keeps its best candidate. A uniform
+1. **Scale search** (the robust first stage): the start's tau, made grey, at the coarsest
+   control points, scaled so that the optical depth across the volume is each of ``DEPTHS`` (and
+   the start itself), the emission solved for each; the best candidate is kept. A uniform
    start of tau = 1 is opaque (optical depth ~100 across neghip): the image is then the
    emission of the outer shell only, every inner control value has a zero derivative, and
    plain LM on (tau, C) creeps out of that plateau.
@@ -36,10 +43,11 @@ Stages (``TFRun.fit``):
    reaches FLOOR (a PSNR above ~100 dB). The scale search and the levels render COARSE_SPP samples
    per pixel (a quarter of the targets' 4: their pixel positions differ, a misfit of the size of
    the edges' aliasing) with at most COARSE_STEPS steps each; the full set of points is then
-   fitted once more at the renderer's own spp, with at most ``max_steps`` steps.
+   fitted once more at the renderer's own spp, then with each channel's own tau (at most
+   ``max_steps`` steps each).
 
 Emission that no view sees (a control point whose tau and its neighbours' are ~0) is kept near its
-start value by a tiny ridge (RIDGE); such a value does not change any image.
+previous value by a tiny ridge (RIDGE); such a value does not change any image.
 """
 import time
 
@@ -149,7 +157,7 @@ class TFRun:
         """Kaufman's Jacobian per channel [pixels, m]: d r / d u at the optimal emission, projected."""
         tau, em = P @ u, P @ w
         # the primal at this point first: bridge's Wavefront keeps its radiance, and every JVP at
-        # the same point then marches only its derivative pass (measured 0.7 s against 1.25 s cold)
+        # the same point then marches only its derivative pass (neghip, 8 views at 64²: 0.7 s, not 1.25 s)
         self.renderer.render(self._values(tau, em), self.seed)
         cols = []
         for j in range(P.shape[1]):
@@ -179,8 +187,8 @@ class TFRun:
     def fit(self, init, max_steps):
         """Fitted values {key: [K, 3] float32} from the start ``init`` (keys -> arrays)."""
         K = len(self.x)
-        em0 = np.asarray(init[self.em_key], np.float64).reshape(K, 3)
-        tau0 = np.asarray(init[self.tau_key], np.float64).reshape(K, 3)
+        em0 = np.maximum(np.asarray(init[self.em_key], np.float64).reshape(K, 3), 0)
+        tau0 = np.maximum(np.asarray(init[self.tau_key], np.float64).reshape(K, 3), 0)
         levels = nested_levels(K)
         bar = None
         if self.progress:
@@ -194,14 +202,17 @@ class TFRun:
         coarse = SceneRenderer(full.scene, full.keys, full.sensors, full.integrator, COARSE_SPP) \
             if spp > COARSE_SPP else full
         self.renderer = coarse
-        # (points, renderer, final): the last level again at the full spp, unless that is COARSE_SPP
-        stages = [(subset, coarse, False) for subset in levels] + [(levels[-1], full, True)]
+        # (points, renderer, grey): all points again at the full spp, unless that is COARSE_SPP, then
+        # with each channel's own tau
+        stages = [(subset, coarse, True) for subset in levels] + [(levels[-1], full, True),
+                                                                  (levels[-1], full, False)]
         if coarse is full:
-            stages = stages[:-2] + stages[-1:]
+            del stages[-2]
         try:
             P = prolongation(self.x, levels[0])
             u, w, state = self._scale_search(tau0[levels[0]], em0[levels[0]], P)
-            for li, (subset, self.renderer, final) in enumerate(stages):
+            for li, (subset, self.renderer, grey) in enumerate(stages):
+                final = self.renderer is full
                 self.level_index = li
                 self.levels.append(len(subset))
                 if li:
@@ -211,7 +222,7 @@ class TFRun:
                     state = self._evaluate(u, w, P)
                     self._record(sum(s[3] for s in state))
                 u, w = self._lm(u, w, P, state, max_steps if final else min(max_steps, COARSE_STEPS),
-                                RTOL if final else COARSE_RTOL, bar)
+                                RTOL if final else COARSE_RTOL, bar, grey)
                 if self._out_of_time():
                     break
         finally:
@@ -224,31 +235,31 @@ class TFRun:
         return {self.tau_key: (P @ u).astype(np.float32), self.em_key: (P @ w).astype(np.float32)}
 
     def _scale_search(self, tau0, em0, P):
-        """The start's tau scaled to each optical depth of DEPTHS (and as given); per channel the best."""
+        """The start's tau, made grey, scaled to each optical depth of DEPTHS (and as given): the best."""
+        tau0 = np.repeat(np.mean(tau0, axis=1, keepdims=True), 3, 1)
         peak = float(np.max(tau0))
         shape = tau0 / peak if peak > 0 else np.ones_like(tau0)
-        candidates = [tau0] if peak > 0 else []
-        candidates += [shape * (d / self.length) for d in DEPTHS]
-        best = [None, None, None]
+        candidates = ([tau0] if peak > 0 else []) + [shape * (d / self.length) for d in DEPTHS]
+        best = None
         for u in candidates:
             state = self._evaluate(u, em0, P)
-            for c in range(3):
-                if best[c] is None or state[c][3] < best[c][1][3]:
-                    best[c] = (u[:, c].copy(), state[c])
+            if best is None or sum(s[3] for s in state) < sum(s[3] for s in best[1]):
+                best = (u, state)
             if self._out_of_time():
                 break
-        u = np.stack([b[0] for b in best], axis=1)
-        state = [b[1] for b in best]
-        w = np.stack([s[0] for s in state], axis=1)
+        u, state = best
         self._record(sum(s[3] for s in state))
-        return u, w, state
+        return u, np.stack([s[0] for s in state], axis=1), state
 
-    def _lm(self, u, w, P, state, steps, rtol, bar):
-        """Levenberg-Marquardt on each channel's tau (emission eliminated), the channels in lockstep."""
+    def _lm(self, u, w, P, state, steps, rtol, bar, grey):
+        """Levenberg-Marquardt on tau (emission eliminated): one grey tau shared by the three channels,
+        or each channel's own (three problems in lockstep, each with its own damping)."""
         m = P.shape[1]
-        lam = np.full(3, 1e-3)
-        floor = FLOOR * float(np.mean(self.target ** 2)) / 3
-        done = [s[3] < floor for s in state]
+        groups = [[0, 1, 2]] if grey else [[0], [1], [2]]
+        lam = np.full(len(groups), 1e-3)
+        floor = FLOOR * float(np.mean(self.target ** 2)) / 3   # per channel
+        loss = lambda st, g: sum(st[c][3] for c in g)
+        done = [loss(state, g) < floor * len(g) for g in groups]
         J, stale = None, False
         for _ in range(int(steps)):
             if all(done) or self._out_of_time():
@@ -257,30 +268,32 @@ class TFRun:
             if J is None:
                 J = self._jacobian(u, w, P, [s[2] for s in state])
             trial = u.copy()
-            for c in range(3):
-                if done[c]:
+            for i, g in enumerate(groups):
+                if done[i]:
                     continue
-                r = state[c][1]
-                g, H = J[c].T @ r, J[c].T @ J[c]
+                grad = sum(J[c].T @ state[c][1] for c in g)
+                H = sum(J[c].T @ J[c] for c in g)
                 diag = np.maximum(np.diag(H), 1e-9 * max(float(np.max(np.diag(H))), 1e-30))
-                free = ~((u[:, c] <= 0) & (g > 0))   # at the bound and pushed below it: frozen
+                free = ~((u[:, g[0]] <= 0) & (grad > 0))   # at the bound and pushed below it: frozen
                 step = np.zeros(m)
-                Hf = H[np.ix_(free, free)] + lam[c] * np.diag(diag[free])
-                step[free] = np.linalg.solve(Hf, -g[free])
-                trial[:, c] = np.maximum(u[:, c] + step, 0.0)
+                step[free] = np.linalg.solve(H[np.ix_(free, free)] + lam[i] * np.diag(diag[free]), -grad[free])
+                trial[:, g] = np.maximum(u[:, g[0]] + step, 0.0)[:, None]
             new = self._evaluate(trial, w, P)
             moved, fast, refused = False, True, False
-            for c in (c for c in range(3) if not done[c]):
-                old = state[c][3]
-                if new[c][3] < old:
-                    u[:, c], w[:, c], state[c] = trial[:, c], new[c][0], new[c]
-                    lam[c] = max(lam[c] / 3, 1e-9)
-                    moved, fast = True, fast and new[c][3] < CHORD * old
-                    done[c] = (old - new[c][3]) / old < rtol or new[c][3] < floor
+            for i, g in enumerate(groups):
+                if done[i]:
+                    continue
+                old, now = loss(state, g), loss(new, g)
+                if now < old:
+                    for c in g:
+                        u[:, c], w[:, c], state[c] = trial[:, c], new[c][0], new[c]
+                    lam[i] = max(lam[i] / 3, 1e-9)
+                    moved, fast = True, fast and now < CHORD * old
+                    done[i] = (old - now) / old < rtol or now < floor * len(g)
                 else:
-                    lam[c] *= 5
+                    lam[i] *= 5
                     refused = True
-                    done[c] = lam[c] > 1e8 and not stale
+                    done[i] = lam[i] > 1e8 and not stale
             # a fast step keeps J for the next one (a chord step); a step refused on an old J renews it
             if moved and not fast or refused and stale:
                 J = None
