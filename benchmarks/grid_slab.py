@@ -19,10 +19,12 @@ few thicknesses). MCML is the exception: its light diffuses sideways, and with 3
 the grid's side faces (vacuum) leak multiply scattered light that an infinite slab keeps: S8 at
 nz 8 (with delta-M; measured with this module's run_config): diffuse R -7.5 / -2.7 / -2.2% at widths 8 / 24 / 64 thicknesses (7 lateral
 voxels at width 8: -3.7%), total T -1.8 / -1.0 / -0.9%; so MCML uses width 64.
-The thick case uses 5 lateral voxels: with 3 its S8 R(mu=1) at nz 64 was -2.6% at width 8 and
--2.3% at width 32, with 5 +1.2% (R(mu=0.1) -3.1 -> -1.6%; measured when the exponential
-first-collision closure came in, the --sensitivity rows repeat it): the side columns next to the
-vacuum side faces bias the centre column, and widening the slab does not remove that.
+The thick case is one lateral voxel 1000 thicknesses wide (a 1D solve): with 3 or 5 lateral voxels
+the side columns next to the vacuum side faces bias the centre column by several percent, with a
+sign and size that change with nz (S8 R(mu=1) at nz 32 / 64 / 128: 3 voxels at width 8 +1.75 /
+-2.6 / -4.95%, 5 voxels +8.5 / +1.2 / -2.65%; one voxel at width 1000 -2.1 / -2.6 / -2.65%, and at
+nz 64 -2.9% at width 200, -3.4% at 100: the leak through the one column's side faces; measured when
+the exponential first-collision closure came in). The --sensitivity rows repeat some of it.
 ``--sensitivity`` measures the result's dependence on width and lateral voxels.
 The medium is the project's ``dvr`` medium with constant coefficients (the grid solvers fail on
 Mitsuba's ``homogeneous`` medium at commits 922de90 and b90991a: grid resampling cannot shape its width-1
@@ -49,10 +51,10 @@ import numpy as np
 from benchmarks.common import panel_row, save_chart, write_results
 from optical_models.app import bench
 
-LATERAL = {"thin": 3, "thick": 5, "mcml": 3}   # lateral voxels per case (below)
+LATERAL = {"thin": 3, "thick": 1, "mcml": 3}   # lateral voxels per case (below)
 CASES = {
     "thin": dict(tau0=1 / 32, albedo=0.2, g=0.0, mu0=0.1, width=40.0, nz=(4, 16), step=0.0),
-    "thick": dict(tau0=32.0, albedo=1.0, g=0.0, mu0=0.1, width=8.0, nz=(32, 64, 128), step=0.25),
+    "thick": dict(tau0=32.0, albedo=1.0, g=0.0, mu0=0.1, width=1000.0, nz=(32, 64, 128), step=0.25),
     "mcml": dict(tau0=2.0, albedo=0.9, g=0.75, mu0=1.0, width=64.0, nz=(8, 16, 32), step=0.0),
 }
 FLUX_SPP, FLUX_BATCHES = 8192, 8  # meter direction sampling, fixed seeds. Measured standard errors (S8, nz 8):
@@ -70,10 +72,9 @@ SERIES = [("zonal", "dvr_zonal", {}, ALL),
           ("P1", "dvr_pn", {"order": 1}, ALL),
           ("P3", "dvr_pn", {"order": 3}, ALL)]
 # (case, series label, [(width, lateral)]) at the case's second nz, last measurement only
-# (thick: S8, whose error at nz 64 depends on the lateral voxels, not the width: R(mu=1) -2.6% with 3
-# lateral voxels at width 8, -2.3% at width 32, +1.2% with 5; the vacuum side faces of the finite grid)
+# (thick: S8, whose error depends on the lateral voxels: the vacuum side faces of the finite grid)
 SENSITIVITY = [("thin", "S4", [(24.0, 3), (40.0, 3), (80.0, 3), (40.0, 9)]),
-               ("thick", "S8", [(8.0, 3), (32.0, 3), (8.0, 5), (8.0, 7)]),
+               ("thick", "S8", [(200.0, 1), (1000.0, 1), (8.0, 3), (8.0, 5)]),
                ("mcml", "S8", [(8.0, 3), (24.0, 3), (64.0, 3), (8.0, 7)])]
 TIMING = ("cold_s: the first measurement of a configuration (compilation, tables, solve); warm_s: the "
           "other measurements (the harness rebuilds the scene: grid resampling + solve + render, compile "
@@ -119,6 +120,7 @@ def integrator(case, model, params, nz=None, lateral=None):
         d["resolution"] = "%d %d %d" % (lateral, lateral, nz)
     if CASES[case]["step"]:
         d["step_size"] = CASES[case]["step"]
+        d["max_steps"] = 10 ** 7        # the march's bound on steps across the (1000-thickness-wide) bbox
     return mi.load_dict(d)
 
 

@@ -104,7 +104,7 @@ def test_disort1_thick_ordinates_first_collision_closure():
 @pytest.mark.slow
 @pytest.mark.parametrize("mu", [0.1, 0.5, 1.0])
 def test_disort1_thick_s8_fine(single_scatter_errors, mu):
-    """S8 at nz 128 (0.25 optical depth per cell), 5 lateral voxels (as benchmarks/grid_slab.py):
+    """S8 at nz 128 (0.25 optical depth per cell), 5 lateral voxels at width 8:
     measured -2.69/-2.37/-2.65% at mu 0.1/0.5/1 with the exponential first-collision closure; with 3
     lateral voxels -3.43/-3.93/-4.95% (before the closure -1.95/-0.04/+0.12%, where its vertical error
     cancelled this negative bias). Tolerance 4%; single scattering: -35 to -72%."""
