@@ -164,11 +164,12 @@ def _run(args, out, init, scene, sensors, held, vol, tf, described):
     if args.render_targets:
         from optical_models.io.scenes import make_integrator
         integrator = make_integrator(model) if model else None
-        images = render_views(scene, sensors + ([held] if held else []), integrator, args.spp)
-        for i, image in enumerate(images[:len(sensors)]):
+        # view k with seed k, as fit renders it; the held-out view with seed 0, as fit scores it (seed N
+        # moved its pixel samples: neghip at 16², a TF fit to 119 dB on 4 views scored 26.4 dB, now 116)
+        for i, image in enumerate(render_views(scene, sensors, integrator, args.spp)):
             imageio.write_image(out / ("target_%02d.exr" % i), image)
         if held:
-            imageio.write_image(out / "held_out.exr", images[-1])
+            imageio.write_image(out / "held_out.exr", render_views(scene, [held], integrator, args.spp)[0])
         print("wrote %d target views%s to %s" % (len(sensors), " + held_out.exr" if held else "", out))
         return 0
     # --workers: the actors build the scene and their views from the descriptions themselves
