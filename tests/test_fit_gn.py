@@ -137,12 +137,13 @@ class _Pair:
 
 def test_levenberg_marquardt_with_a_few_cg_iterations_fits_the_tf():
     """The 12 TF extinction values of test_fit's LM test with CGLS at 4 iterations per step
-    (matrix-free: 5 J v + 4 J^T w per step) instead of the dense Jacobian. After 15 steps the loss
-    fell from 5.0e-3 to 5.8e-8 ... 9.8e-8 and the largest relative error (the weakly seen blue
-    extinction of the densest point) was 0.020 ... 0.21 over 8 runs: the reverse pass's float
-    atomics sum in a varying order, and a truncated solve follows that into slightly different
-    paths (dense QR, test_fit: 1e-4 after 10 steps, forward mode only). 1e4 and 0.5 leave 5x and
-    2.4x to the worst run."""
+    (matrix-free: 5 J v + 4 J^T w per step) instead of the dense Jacobian. Over 9 runs, 15 steps
+    took the loss from 5.0e-3 to 6.8e-8 ... 8.6e-8; the largest relative error (the weakly seen
+    blue extinction of the densest point) was 0.024 ... 0.032 in the 4 runs that logged it (dense
+    QR, test_fit: 1e-4 after 10 steps). The runs differ a little: the reverse pass's float atomics
+    sum in a varying order. 5e-7 and 0.1 leave about 6x and 3x. (Before the bridge ran its host
+    callbacks one at a time, about 1 run in 3 ended near 5e-6 and 0.2, with Dr.Jit on one thread
+    too: most likely two callbacks at once on the shared scene; none did in 13 runs since.)"""
     scene, vol = tf_scene()
     sensors = two_views(vol)
     targets = list(V.render_views(scene, sensors))
@@ -150,5 +151,5 @@ def test_levenberg_marquardt_with_a_few_cg_iterations_fits_the_tf():
               progress=False)
     key = F.resolve_keys(mi.traverse(scene), ["tf.tau"])[0]
     tau = np.ravel(r.values[key]).reshape(4, -1)
-    assert r.final_loss < r.initial_loss / 1e4
-    assert np.abs(tau / np.array([0.02, 0.05, 0.1, 0.2])[:, None] - 1).max() < 0.5, tau
+    assert r.final_loss < 5e-7 < r.initial_loss / 1e3
+    assert np.abs(tau / np.array([0.02, 0.05, 0.1, 0.2])[:, None] - 1).max() < 0.1, tau

@@ -32,6 +32,8 @@ Seeds: a stochastic render uses a fresh seed on each primal evaluation when
 ``fresh_seeds`` is set (decorrelated Monte Carlo steps); the seed travels as a
 residual so that the derivative of an evaluation replays exactly its paths.
 """
+import threading
+
 import numpy as np
 
 
@@ -64,28 +66,30 @@ class ImageMap:
         seed_struct = jax.ShapeDtypeStruct((), jnp.int32)
 
         def host_render(x):
-            seed = self.seed()
-            return self.render(_host(x), seed), np.int32(seed)
+            with _HOST:
+                seed = self.seed()
+                return self.render(_host(x), seed), np.int32(seed)
 
         def primal(x):
             return jax.pure_callback(host_render, (image, seed_struct), x, vmap_method="sequential")
 
         def jvp_fn(residual, v):
             x, seed = residual
-            return jax.pure_callback(lambda x, s, v: self.jvp(_host(x), int(s), _host(v)),
+            return jax.pure_callback(lambda x, s, v: _serial(self.jvp, _host(x), int(s), _host(v)),
                                      image, x, seed, v, vmap_method="sequential")
 
         def vjp_fn(residual, w):
             x, seed = residual
             struct = {k: jax.ShapeDtypeStruct(np.shape(x[k]), jnp.float32) for k in x}
-            return jax.pure_callback(lambda x, s, w: self.vjp(_host(x), int(s), np.asarray(w)),
+            return jax.pure_callback(lambda x, s, w: _serial(self.vjp, _host(x), int(s), np.asarray(w)),
                                      struct, x, seed, w, vmap_method="sequential")
 
         if dense:
             def host_linearise(x):
-                seed = self.seed()
-                x = _host(x)
-                return self.render(x, seed), self.jacobian(x, seed)
+                with _HOST:
+                    seed = self.seed()
+                    x = _host(x)
+                    return self.render(x, seed), self.jacobian(x, seed)
 
             @jax.custom_jvp
             def render_dense(x):
@@ -283,6 +287,16 @@ def dense_tangents(x, v):
     """A custom_jvp's tangents with JAX's symbolic zeros (untouched inputs) made explicit zeros."""
     import jax.numpy as jnp
     return {k: jnp.zeros_like(x[k]) if type(v[k]).__name__ == "SymbolicZero" else v[k] for k in x}
+
+
+# XLA's CPU runtime may run independent host callbacks (e.g. a trust region's J v beside the next
+# primal) on two threads at once; they share the scene's parameters, so they run one at a time
+_HOST = threading.RLock()
+
+
+def _serial(fn, *args):
+    with _HOST:
+        return fn(*args)
 
 
 def _host(tree):
