@@ -46,6 +46,22 @@ def test_one_wavefront_renders_and_derivatives_equal_the_per_view_ones(tf_pair):
     assert np.abs(wavefront.jvp(y, 0, v) - per_view.jvp(y, 0, v)).max() <= 1e-5 * np.abs(jv).max()
 
 
+def test_wavefront_follows_a_change_of_spp(tf_pair):
+    """The rays and the kept primal are keyed by (seed, spp): fit()'s evaluation at eval_spp after
+    training renders at another spp reshaped 2-spp rays as 4-spp ones (ValueError) before."""
+    per_view, wavefront, keys = tf_pair
+    x = per_view.values()
+    wavefront.render(x, 3)
+    try:
+        for r in (per_view, wavefront):
+            r.spp = 4
+        img = per_view.render(x, 3)
+        assert np.abs(wavefront.render(x, 3) - img).max() <= 1e-5 * np.abs(img).max()
+    finally:
+        for r in (per_view, wavefront):
+            r.spp = 0
+
+
 def test_channel_compressed_jacobian_equals_the_per_view_one():
     """One J v per control point (all RGB channels at once) gives every column exactly."""
     scene, vol = tf_scene()

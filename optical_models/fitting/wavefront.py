@@ -38,8 +38,8 @@ class Wavefront:
 
     def __init__(self, renderer):
         self.r = renderer
-        self._rays = (None, None)       # (seed, (ray, weight)) of the last seed
-        self._primal = (None, None)     # ((stamp, seed), L) of the last primal
+        self._rays = (None, None)       # ((seed, spp), (ray, weight)) of the last rays
+        self._primal = (None, None)     # ((stamp, seed, spp), L) of the last primal
         self._marcher = None
 
     @staticmethod
@@ -73,7 +73,7 @@ class Wavefront:
         import drjit as dr
         import mitsuba as mi
         r = self.r
-        if self._rays[0] != seed:
+        if self._rays[0] != (seed, self.spp()):
             parts = []
             with dr.suspend_grad():
                 for i, sensor in enumerate(r.sensors):
@@ -86,7 +86,7 @@ class Wavefront:
                 ray = dr.zeros(mi.Ray3f, dr.width(cols[0]))
                 ray.o, ray.d, ray.maxt, ray.time, ray.wavelengths = cols[:5]
                 dr.eval(ray, cols[5])
-            self._rays = (seed, (ray, cols[5]))
+            self._rays = ((seed, self.spp()), (ray, cols[5]))
         ray, weight = self._rays[1]
         # the march's own random numbers (jittered or Monte Carlo terms): one sampler for all lanes
         sampler = r.sensors[0].sampler().clone()
@@ -119,7 +119,7 @@ class Wavefront:
         return a.mean(axis=3, dtype=np.float64).astype(np.float32)
 
     def _stamp(self, values, seed):
-        return tuple((k, np.asarray(values[k]).tobytes()) for k in self.r.keys), int(seed)
+        return tuple((k, np.asarray(values[k]).tobytes()) for k in self.r.keys), int(seed), self.spp()
 
     def primal_state(self, values, seed):
         """Per-ray radiance L at (values, seed) (marched unless the last primal was there)."""
