@@ -188,24 +188,34 @@ class SceneRenderer(ImageMap):
             return self.wavefront.render(values, seed)
         self.set(values)
         self.renders += len(self.sensors)
-        out = np.empty(self.image_shape, np.float32)
+        images = []
         with dr.suspend_grad():
             for i, sensor in enumerate(self.sensors):
-                out[i] = np.asarray(self.integrator.render(self.scene, sensor, seed=int(seed) + i,
-                                                           spp=self.spp)).reshape(out.shape[1:])
+                images.append(self.integrator.render(self.scene, sensor, seed=int(seed) + i, spp=self.spp))
+                dr.eval(images[-1])     # launched, not waited for: the next view traces meanwhile
+        return self._stack(images)
+
+    def _stack(self, images):
+        """The views' Dr.Jit images as one numpy array [N, h, w, C] (read back once, at the end:
+        reading each view back before tracing the next left the cores idle while Python traced)."""
+        out = np.empty(self.image_shape, np.float32)
+        for i, img in enumerate(images):
+            out[i] = np.asarray(img).reshape(out.shape[1:])
         return out
 
     def jvp(self, values, seed, tangents):
         """J v: derivative images [N, h, w, C] along ``tangents`` (dict key -> array)."""
         if self.wavefront:
             return self.wavefront.jvp(values, seed, tangents)
-        out = np.empty(self.image_shape, np.float32)
+        import drjit as dr
+        images = []
         try:
             for i, sensor in enumerate(self.sensors):
                 self._attach(values, tangents)
-                img = self.integrator.render_forward(self.scene, self.params, sensor,
-                                                     seed=int(seed) + i, spp=self.spp)
-                out[i] = np.asarray(img).reshape(out.shape[1:])
+                images.append(self.integrator.render_forward(self.scene, self.params, sensor,
+                                                             seed=int(seed) + i, spp=self.spp))
+                dr.eval(images[-1])
+            out = self._stack(images)
         finally:
             self._release(values)
         self.renders += 2 * len(self.sensors)
@@ -217,7 +227,7 @@ class SceneRenderer(ImageMap):
         import mitsuba as mi
         if self.wavefront:
             return self.wavefront.vjp(values, seed, cotangent)
-        grads = {k: np.zeros(np.shape(values[k]), np.float32) for k in self.keys}
+        sums = dict.fromkeys(self.keys)     # the views' gradients summed in Dr.Jit, read back once
         try:
             for i, sensor in enumerate(self.sensors):
                 leaves = self._attach(values)
@@ -225,7 +235,10 @@ class SceneRenderer(ImageMap):
                 self.integrator.render_backward(self.scene, self.params, w, sensor,
                                                 seed=int(seed) + i, spp=self.spp)
                 for k in self.keys:
-                    grads[k] += to_numpy(dr.grad(leaves[k])).reshape(grads[k].shape)
+                    g = dr.detach(dr.grad(leaves[k]))
+                    sums[k] = g if sums[k] is None else sums[k] + g
+                dr.eval(list(sums.values()))
+            grads = {k: to_numpy(sums[k]).reshape(np.shape(values[k])) for k in self.keys}
         finally:
             self._release(values)
         self.renders += 2 * len(self.sensors)
