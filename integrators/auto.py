@@ -114,23 +114,20 @@ def film_pixels(scene):
     return int(np.prod(np.array(crop[key])))
 
 
-GRID_EMITTERS = ("DirectionalEmitter", "PointLight", "ConstantBackgroundEmitter")   # as grid_scene.scene_lights
-
-
 def grid_medium(scene):
     """(the one medium a grid solver would solve, whether the lights are grey, "") or (None, None,
     why the grid solvers do not apply); without importing the solvers (JAX: ~10 s cold)."""
-    from .grid_scene import SAMPLED_EMITTERS, refuse_opaque_inside
+    from .grid_scene import DIRECT_EMITTERS, SAMPLED_EMITTERS, refuse_opaque_inside
     media = scene_media(scene)
     if len(media) != 1:
         return None, None, "grid solvers not considered: %d media (they need one)" % len(media)
     grey = True
     for emitter in scene.emitters():
         kind = emitter.class_name()
-        if kind not in GRID_EMITTERS + tuple(SAMPLED_EMITTERS):
+        if kind not in DIRECT_EMITTERS + SAMPLED_EMITTERS:
             return None, None, "grid solvers not considered: emitter %s" % kind
         values = [np.ravel(np.array(v)) for k, v in mi.traverse(emitter).items() if k.endswith(".value")]
-        grey = grey and kind in GRID_EMITTERS and all(np.ptp(v) == 0 for v in values)
+        grey = grey and kind in DIRECT_EMITTERS and all(np.ptp(v) == 0 for v in values)
     try:
         refuse_opaque_inside(scene, media[0], "dvr_auto")
     except InputError as e:

@@ -18,6 +18,7 @@ from . import surfaces as _surfaces
 DEFAULT_RESOLUTION = 16   # the largest grid with dense zonal form factors
 MAX_CELLS = 64 ** 3       # default budget of solver voxels (``max_cells``)
 EMITTER_SAMPLES = 64      # solver lights per area light or envmap (``emitter_samples``)
+DIRECT_EMITTERS = ("DirectionalEmitter", "PointLight", "ConstantBackgroundEmitter")   # solver lights as they are
 SAMPLED_EMITTERS = ("AreaLight", "SpotLight", "EnvironmentMapEmitter")
 
 
