@@ -181,17 +181,18 @@ def hg_cube():
 
 @pytest.mark.parametrize("order", [1, 3])
 def test_hg_phase_closer_to_ordinates_than_isotropic_treatment(hg_cube, order):
-    # measured L1 error of the multiple scattering against S8: P1 0.070 (isotropic-treated 0.340),
-    # SP3 0.094, total -5.3% (0.138, +8.8% before its l = 2, 3 sources; 0.388 isotropic-treated); the
-    # transport-corrected D without the first-moment source Q1 is as bad as the isotropic treatment
-    # (P1 0.322, total -27%), so Q1 is what matters
+    # measured L1 error of the multiple scattering against S8 (with its exponential first-collision
+    # closure): P1 0.079 (isotropic-treated 0.339; 0.096 with the first-collision source at the cell
+    # centre instead of its centroid), SP3 0.110 (0.384 isotropic-treated; 0.101 centred), total +0.4%,
+    # -7.4%.  Against S8 before its closure, centred: P1 0.070, SP3 0.094; the transport-corrected D
+    # without the first-moment source Q1 is as bad as the isotropic treatment (P1 0.322), so Q1 is what matters
     m, light, ref = hg_cube
     iso, _ = solve(m, light, order)
     hg, warns = solve(m, light, order, phase=("hg", 0.7))
     assert hg.converged and not warns
     e_iso, e_hg = l1(multiple(iso), ref), l1(multiple(hg), ref)
     assert e_hg < (0.09, 0.12)[order // 3] and e_hg < 0.5 * e_iso, (e_hg, e_iso)
-    assert abs(multiple(hg).sum() / ref.sum() - 1) < (0.03, 0.08)[order // 3]   # measured +1.5%, -5.3%
+    assert abs(multiple(hg).sum() / ref.sum() - 1) < (0.03, 0.08)[order // 3]   # measured +0.4%, -7.4%
 
 
 @pytest.mark.parametrize("order", [1, 3])

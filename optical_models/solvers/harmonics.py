@@ -42,12 +42,14 @@ n (c_lm = f_l·Y_lm(n); ``delta_m.collided_moments``).  Measured on the MCML sla
 incidence, delta-M f = g^4; benchmarks/grid_slab.py): diffuse R +7.7% / +18.7% at nz 8 / 32
 without the l = 2, 3 sources (a fluence ~20% high, which cancelled the l <= 1 gather's truncation:
 -16% even on the exact transport field), -23% with them but the l <= 1 gather, -1.0% / -2.0%
-with both.  Measured on an 8^3 cube (tau 1 per voxel, albedo 0.9, sun (0.3, 0.2, -1)) against S8
-ordinates with the same phase, L1 error of the multiple scattering: HG 0.7 P1 0.070
-(isotropic-treated 0.340; transport D without Q1 0.322), SP3 0.094 (0.138 without the l = 2, 3
-sources, 0.089 with n = z, 0.136 with n = ω_light; 0.388 isotropic-treated); HG -0.5 P1 0.133
-(0.152); blinn P1 0.110 (0.140); isotropic P1 0.062, SP3 0.144.  The sky's higher moments are
-neglected (isotropic sky light keeps Q only).
+with both.  The lights' first-collision source sits at its centroid in each cell
+(``source_displacement``): DISORT 1 thick (tau0 32, mu0 0.1, R(mu=1), benchmarks/grid_slab.py) P1
++32.4/+10.5/+0.7% -> +8.4/-0.4/-2.9% at nz 32/64/128, SP3 +42.4/+17.1/+4.6% -> +13.7/+3.4/-0.1%; MCML
+unchanged.  8^3 cube (tau 1 per voxel, albedo 0.9, sun (0.3, 0.2, -1)), L1 error of the multiple
+scattering against S8: HG 0.7 P1 0.079 (centred 0.096; isotropic-treated 0.339), SP3 0.110 (0.101;
+0.384); against S8 before its exponential closure, centred: P1 0.070 (no Q1 0.322), SP3 0.094 (no l = 2,
+3 sources 0.138, n = z 0.089, n = ω_light 0.136); HG -0.5 P1 0.133 (0.152); blinn P1 0.110 (0.140);
+isotropic P1 0.062, SP3 0.144.  The sky's higher moments are neglected (sky light keeps Q only).
 
 SP3 (not full P3) is what P_N volume renderers commonly use; it is exact P3 in slab geometry.
 
@@ -379,6 +381,17 @@ def source_moments(direct, sig_s, g, shape, normal=None):
     return Q1, float(g[2]) * q2 * sig_s, float(g[3]) * normal[..., None] * (q3 * sig_s)[None]
 
 
+def source_displacement(direct, sig_s, spacing, shape):
+    """Dipole M = Q_d·δ [3 (x, y, z), z, y, x, C] of the lights' first-collision source Q_d = sigma_s·phi_d:
+    it falls as the beam, e^(-s_a·u) across the cell (u in [-1/2, 1/2], s_a ``grid.first_collision_slopes``),
+    centroid δ_a = -Δ_a·(coth(s_a/2) - 2/s_a)/2 (-Δ_a/2 when opaque); to first order the centred source
+    plus -∇·M, entering as Q1/sigma_a1 does."""
+    s = jnp.clip(grid.first_collision_slopes(direct.fluence, shape), -30.0, 30.0)
+    h = 0.5 * jnp.where(jnp.abs(s) < 1e-2, 1.0, s)
+    u = -0.5 * jnp.where(jnp.abs(s) < 1e-2, s / 6.0, 1.0 / jnp.tanh(h) - 1.0 / h) * np.asarray(spacing)[:, None, None]
+    return u.reshape((3,) + shape + (-1,)) * (sig_s * direct.fluence)[None]
+
+
 def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=None, tol=1e-5,
              max_iter=2000, sky_directions=64):
     """P1 (order=1) or SP3 (order=3) collided fluence; returns a grid.Solution (isotropic scatter;
@@ -406,9 +419,13 @@ def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=N
     sig_an = [jnp.maximum(sig - float(g[l]) * sig_s, floor) for l in (1, 2, 3)]
     Q = sig_s * phi_u + 4 * np.pi * emission
     Q1 = q2 = Q3 = normal = None
-    if direct.components and np.any(g[1:] != 0):
-        normal = slab_normal(direct, medium.spacing) if order == 3 else None
+    if direct.components:
+        normal = slab_normal(direct, medium.spacing) if order == 3 and np.any(g[2:] != 0) else None
         Q1, q2, Q3 = source_moments(direct, sig_s, g, medium.shape, normal)
+        M = source_displacement(direct, sig_s, medium.spacing, medium.shape)
+        Q1 = Q1 + M * sig_an[0][None]                      # -∇·(Q1/sigma_a1 + M) in the phi_1 row
+        if order == 3:                                     # and -(2/3) of the displaced source in phi_2's
+            Q3 = (0.0 if Q3 is None else Q3) - 2.0 / 3.0 * M * sig_an[2][None]
     phi_c, x, cur, steps, ok, res = _collided(sig_a, *sig_an, Q, Q1, q2, Q3, medium.spacing, order, tol, max_iter)
     scatter = sig_s * (phi_u + phi_c) / (4 * np.pi)
     conv = ok & (res < 10 * tol)

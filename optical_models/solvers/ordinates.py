@@ -26,7 +26,7 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
   psi_cell = θ psi_out + (1-θ) psi_in, θ(x) = (1 - (1-e^-x)/x)/(1 - e^-x), x = tau·Δ_a/|Ω_a|
   (exact in 1D for a constant source; diamond in vacuum, step for opaque cells), negative
   outflows set to 0 (fix-up).  The lights' first-collision source is not constant in a cell: it
-  falls as the beam does, e^-(slope_a) per cell along each axis (``first_collision_slopes``, from
+  falls as the beam does, e^-(slope_a) per cell along each axis (``grid.first_collision_slopes``, from
   the uncollided fluence of neighbour cells), and its share of the closure gets the 1D-exact term
   psi_cell = θ psi_out + (1-θ) psi_in + beta·q_1/tau (``exponential_closure``).  Measured (DISORT 1
   thick slab, tau0 32, mu0 0.1, S8, R(mu=1); benchmarks/grid_slab.py): +26.9% / +10.8% at nz 32 / 64
@@ -219,17 +219,6 @@ def _sweep(shape, q, sig, idx, up, c, qf, slope, sign):
     return jax.vmap(_sweep_one, in_axes=(0, None, 0, 0, 0, 0, None, 0))(q, sig, idx, up, c, qf, slope, sign)
 
 
-def first_collision_slopes(phi, shape):
-    """Decay of the uncollided fluence phi [z, y, x, C] per cell along each axis, -Δ_a ∂ln phi/∂x_a
-    [3 (x, y, z), N, C] (central differences of ln phi between neighbour cells, one-sided at the grid's
-    faces; exact for the exponential of a beam, e^-tau_a per cell of optical depth tau_a along its
-    path): the profile of the first-collision source inside each cell, closed by ``exponential_closure``."""
-    nc = phi.shape[-1]
-    lp = jnp.log(jnp.maximum(phi, jnp.maximum(1e-30 * jnp.max(phi), 1e-37)))
-    out = [-jnp.gradient(lp, axis=ax) if shape[ax] > 1 else jnp.zeros_like(lp) for ax in (2, 1, 0)]
-    return jnp.stack(out).reshape(3, -1, nc)
-
-
 def _transmittances(medium, dirs):
     """grid.transmittance_from for every voxel and each direction of dirs [J, 3], one walk: [J, N, C]."""
     n = int(np.prod(medium.shape))
@@ -334,7 +323,7 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
         lobe = _normalised_lobe(phase, dirs, wts, jnp.reshape(d, (-1, 3)))       # [K, 1 or N]
         q1 = q1 + lobe[..., None] * phi[None]
     qf = scat[None] * q1
-    slope = first_collision_slopes(direct.fluence, shape)
+    slope = grid.first_collision_slopes(direct.fluence, shape)
     phi_sky = jnp.zeros((n, nc), jnp.float32)
     sky_rad = 0.0
     if sky is not None:

@@ -127,3 +127,15 @@ def uncollided_fluence(medium, lights, sky_directions=64):
     if sky is not None:
         phi = phi + sky_fluence(medium, sky, sky_directions)
     return direct, phi
+
+
+def first_collision_slopes(phi, shape):
+    """Decay of the uncollided fluence phi [z, y, x, C] per cell along each axis, -Δ_a ∂ln phi/∂x_a
+    [3 (x, y, z), N, C] (central differences of ln phi between neighbour cells, one-sided at the grid's
+    faces; exact for the exponential of a beam, e^-tau_a per cell of optical depth tau_a along its
+    path): the profile of the first-collision source inside each cell, closed by
+    ``ordinates.exponential_closure`` (S_N) and moved to its centroid by ``harmonics.source_displacement`` (P_N)."""
+    nc = phi.shape[-1]
+    lp = jnp.log(jnp.maximum(phi, jnp.maximum(1e-30 * jnp.max(phi), 1e-37)))
+    out = [-jnp.gradient(lp, axis=ax) if shape[ax] > 1 else jnp.zeros_like(lp) for ax in (2, 1, 0)]
+    return jnp.stack(out).reshape(3, -1, nc)
