@@ -384,8 +384,7 @@ def source_moments(direct, sig_s, g, shape, normal=None):
 def source_displacement(direct, sig_s, spacing, shape):
     """Dipole M = Q_d·δ [3 (x, y, z), z, y, x, C] of the lights' first-collision source Q_d = sigma_s·phi_d:
     it falls as the beam, e^(-s_a·u) across the cell (u in [-1/2, 1/2], s_a ``grid.first_collision_slopes``),
-    centroid δ_a = -Δ_a·(coth(s_a/2) - 2/s_a)/2 (-Δ_a/2 when opaque); to first order the centred source
-    plus -∇·M, entering as Q1/sigma_a1 does."""
+    centroid δ_a = -Δ_a·(coth(s_a/2) - 2/s_a)/2 (-Δ_a/2 opaque): the centred source plus -∇·M, as Q1/sigma_a1."""
     s = jnp.clip(grid.first_collision_slopes(direct.fluence, shape), -30.0, 30.0)
     h = 0.5 * jnp.where(jnp.abs(s) < 1e-2, 1.0, s)
     u = -0.5 * jnp.where(jnp.abs(s) < 1e-2, s / 6.0, 1.0 / jnp.tanh(h) - 1.0 / h) * np.asarray(spacing)[:, None, None]
