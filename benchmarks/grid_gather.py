@@ -23,11 +23,11 @@ Run:  python -m benchmarks.grid_gather [--resolution 16] [--spp 16] [--rounds 5]
 Writes benchmarks/results/grid_gather.json and benchmarks/charts/grid_gather.png.
 """
 import argparse
-import time
 import warnings
 
 import numpy as np
 
+from benchmarks import grid_solvers
 from benchmarks.common import save_chart, subplots, write_results
 from optical_models.app import bench
 
@@ -38,19 +38,8 @@ GATHERS = ("stochastic", "trilinear")
 
 
 def scene(albedo, size):
-    from benchmarks import grid_solvers
     value = albedo if np.isscalar(albedo) else {"type": "rgb", "value": albedo}
     return grid_solvers.cube_scene(size, 1.5, {"type": "hg", "g": 0.5}, value)
-
-
-def timed(scene, integrator, spp, seed):
-    import drjit as dr
-    import mitsuba as mi
-    t0 = time.perf_counter()
-    img = mi.render(scene, integrator=integrator, spp=spp, seed=seed)
-    dr.eval(img)
-    dr.sync_thread()
-    return np.array(img, np.float64), time.perf_counter() - t0
 
 
 def kernels(render):
@@ -75,10 +64,10 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
 
     def render(kind, seed):                 # one solve serves both gathers: only the march is rebuilt
         if kind == "single_scatter":
-            return timed(sc, ss, spp, seed)
+            return grid_solvers.timed_render(sc, ss, spp, seed)
         if integ.stochastic != (kind == "stochastic"):
             integ.stochastic, integ._cache = kind == "stochastic", (None, None)
-        return timed(sc, integ, spp, seed)
+        return grid_solvers.timed_render(sc, integ, spp, seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         solve = render(GATHERS[0], 0)[1]

@@ -78,7 +78,8 @@ def smoke_scene(size):
     return mi.load_dict(d)
 
 
-def _render(scene, integrator, spp, seed):
+def timed_render(scene, integrator, spp, seed):
+    """(image as float64, wall seconds) of one synchronised render."""
     import drjit as dr
     import mitsuba as mi
     t0 = time.perf_counter()
@@ -91,8 +92,8 @@ def _render(scene, integrator, spp, seed):
 def reference(scene, spp, log):
     import mitsuba as mi
     mc = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1})
-    a, ta = _render(scene, mc, spp // 2, 101)
-    b, tb = _render(scene, mc, spp // 2, 202)
+    a, ta = timed_render(scene, mc, spp // 2, 101)
+    b, tb = timed_render(scene, mc, spp // 2, 202)
     ref = (a + b) / 2
     noise = bench.rel_l2(a, b) / 2   # ||a-b||/2 = noise of the mean of the halves
     log("  reference dvr_multiple_mc %d spp: %.1f s, noise %.4f" % (spp, ta + tb, noise))
@@ -101,8 +102,8 @@ def reference(scene, spp, log):
 
 def _pair(scene, integrator, spp):
     """Two independent renders (seeds 1, 2; the first is the cold one): their mean, its noise, times."""
-    a, cold = _render(scene, integrator, spp, 1)
-    b, warm = _render(scene, integrator, spp, 2)
+    a, cold = timed_render(scene, integrator, spp, 1)
+    b, warm = timed_render(scene, integrator, spp, 2)
     return (a + b) / 2, bench.rel_l2(a, b) / 2, cold, warm
 
 
@@ -165,15 +166,15 @@ def equal_error(name, size, spp_ref, spp, log):
     integ = mi.load_dict(dict(type=model, **params))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        x, cold = _render(scene, integ, spp, 1)
-        _, warm = _render(scene, integ, spp, 2)
+        x, cold = timed_render(scene, integ, spp, 1)
+        _, warm = timed_render(scene, integ, spp, 2)
     e_grid = _err(x, ref, noise, 0.0)[0]
     t_grid = float(integ.solution.solve_time) + warm
     mc = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1})
-    _render(scene, mc, 1, 0)                                            # compile
+    timed_render(scene, mc, 1, 0)                                            # compile
     points = []
     for n in EQUAL_ERROR["mc_spp"]:
-        y, t = _render(scene, mc, n, 3)
+        y, t = timed_render(scene, mc, n, 3)
         points.append({"spp": n, "warm_s": t, "rel_l2": _err(y, ref, noise, 0.0)[0]})
         log("  dvr_multiple_mc %4d spp: %.2f s, error %.4f" % (n, t, points[-1]["rel_l2"]))
     last = points[-1]

@@ -150,7 +150,7 @@ class Marcher:
         # only plain null boundaries (e.g. a medium's bbox shape): no surface is lit or followed,
         # the lit term is zero, and skipping its trace (a shadow march per stretch) halves the
         # trace; its random numbers are still drawn (masked off, as the term draws them there)
-        self.draws_only = self.lit is not None and all(_pure_null(s.bsdf()) for s in scene.shapes())
+        self.draws_only = self.lit is not None and _surfaces.only_pure_null(scene)
         self.media = _media.scene_media(scene)
         self.lanes = _media.MediumLanes(self.media)
         self.steps = [step_size or default_step(scene, m) for m in self.media]
@@ -250,7 +250,7 @@ class Marcher:
             if self.end == "emitters":
                 I0 = _surfaces.emission(scene, si, depth, pdf, p_bounce, active)
                 if self.draws_only:
-                    _lit_draws(sampler)
+                    _surfaces.unlit_draws(sampler)
                 elif self.lit is not None:
                     ctx = Context(scene, sampler, mode, idx, delta_g=dL_in * Tr)
                     I0 += self.lit(ctx, si, bsdf, hit & (depth == 0))
@@ -388,24 +388,6 @@ class Marcher:
                     if ctx is not None and ctx.tangent_g is not None:
                         dL = dL + dr.select(active, Tr * hs * w * ctx.tangent_g, 0)
         return (dr.detach(T), dr.detach(c), dr.detach(tau1), dr.detach(g1), dL)
-
-
-def _pure_null(bsdf):
-    """A null boundary with no lobes (``surfaces``' pure null: passed straight, never lit)."""
-    flags = bsdf.flags()
-    return (mi.has_flag(flags, mi.BSDFFlags.Null) and not mi.has_flag(flags, mi.BSDFFlags.Smooth)
-            and not (mi.has_flag(flags, mi.BSDFFlags.DeltaReflection)
-                     or mi.has_flag(flags, mi.BSDFFlags.DeltaTransmission)))
-
-
-def _lit_draws(sampler):
-    """The random numbers ``surfaces.SurfaceLight`` (one 2D emitter sample) and the followed
-    ``next_direction`` (1D + 2D for the BSDF sample) draw at a stretch's end, all masked off at a
-    pure null boundary: drawn alike so that every sampler's sequence is the lit term's own."""
-    off = mi.Bool(False)
-    sampler.next_2d(off)
-    sampler.next_1d(off)
-    sampler.next_2d(off)
 
 
 def default_step(scene, medium):

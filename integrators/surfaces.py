@@ -56,6 +56,26 @@ def _flags(bsdf, hit):
     return null, delta, smooth
 
 
+def pure_null(null, delta, smooth):
+    """A null boundary with no lobes: passed straight, never lit."""
+    return null & ~delta & ~smooth
+
+
+def only_pure_null(scene):
+    """Whether every shape of the scene is a pure null boundary (e.g. a medium's bbox shape)."""
+    return all(dr.all(pure_null(*_flags(shape.bsdf(), mi.Bool(True)))) for shape in scene.shapes())
+
+
+def unlit_draws(sampler):
+    """The random numbers ``SurfaceLight`` (one 2D emitter sample) and the followed
+    ``next_direction`` (1D + 2D for the BSDF sample) draw at a pure null boundary, all masked off:
+    drawn alike where they are skipped, so that every sampler's sequence stays theirs."""
+    off = mi.Bool(False)
+    sampler.next_2d(off)
+    sampler.next_1d(off)
+    sampler.next_2d(off)
+
+
 def mis_weight(a, b):
     """Power heuristic a²/(a² + b²), 0 where a = 0 (as volpath's)."""
     a2 = a * a
@@ -72,19 +92,19 @@ def next_direction(sampler, si, bsdf, d, depth, hit, follow):
     weighted by ``eval_null_transmission``.
     """
     null, delta, smooth = _flags(bsdf, hit)
-    pure_null = hit & null & ~delta & ~smooth
+    passed = hit & pure_null(null, delta, smooth)
     weight = dr.ones(mi.Spectrum, dr.width(d))
     pdf = dr.zeros(mi.Float, dr.width(d))
     if not follow:
         through = hit & null
-        weight = dr.select(through & ~pure_null, bsdf.eval_null_transmission(si, through & ~pure_null), weight)
+        weight = dr.select(through & ~passed, bsdf.eval_null_transmission(si, through & ~passed), weight)
         return through, mi.Vector3f(d), weight, depth, pdf
-    chain = hit & ~pure_null & (null | (depth == 0))
+    chain = hit & ~passed & (null | (depth == 0))
     bs, w = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(chain), sampler.next_2d(chain), chain)
     chain &= (bs.pdf > 0) & dr.any(w > 0)
     sampled_null = chain & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
     bounce = chain & ~sampled_null & (depth == 0)
-    passes = pure_null | sampled_null | bounce
+    passes = passed | sampled_null | bounce
     d_next = dr.select(bounce, si.to_world(bs.wo), d)
     weight = dr.select(sampled_null | bounce, w, weight)
     pdf = dr.select(bounce & ~has_delta_lobe(bs.sampled_type), bs.pdf, 0)
