@@ -318,24 +318,26 @@ def test_spp_that_would_take_hours_is_refused_with_an_estimate(tmp_path, capsys)
             fragments=("100000x100000", "--max-pixels"))
 
 
-def test_render_passes_stay_short_so_that_sigint_is_answered(tmp_path, monkeypatch):
+def test_render_passes_are_short_and_fixed_by_the_sample_count(tmp_path, monkeypatch):
     """Python raises KeyboardInterrupt only between mi.render calls: the first pass (the compile) has
-    1 spp and every pass after it fits the budget (the first two were 4 spp each: 11-15 s at 256²)."""
+    1 spp, the second up to 4, the later ones at most ``pass_rays`` camera samples. The split ignores
+    time, so a slow machine (a clock 1000x slower here) gives the same image for the same seed (it used
+    to size its passes by time: the same seed gave different images above 8 spp)."""
     import mitsuba as mi
     from optical_models.app import render as render_mod
     scene = mi.load_file(str(scene_file(tmp_path)))
     calls, real = [], mi.render
 
-    def timed(*args, spp=None, **kwargs):
-        t = time.perf_counter()
-        image = np.array(real(*args, spp=spp, **kwargs))
-        calls.append((spp, time.perf_counter() - t))
-        return image
-    monkeypatch.setattr(mi, "render", timed)
-    image, _ = render_mod.render(scene, spp=40, progress=False, pass_budget_s=0.05)
-    assert calls[0][0] == 1 and sum(k for k, _ in calls) == 40 and image.shape == (8, 8, 3)
-    per_spp = calls[1][1] / calls[1][0]   # the warm pass the later ones are sized from
-    assert all(k == 1 or k * per_spp <= 0.05 * 1.01 for k, _ in calls[2:]), calls
+    def recorded(*args, spp=None, **kwargs):
+        calls.append(spp)
+        return real(*args, spp=spp, **kwargs)
+    monkeypatch.setattr(mi, "render", recorded)
+    image, _ = render_mod.render(scene, spp=40, progress=False, pass_rays=64 * 8)
+    assert calls == [1, 4, 8, 8, 8, 8, 3] and image.shape == (8, 8, 3), calls
+    clock = time.perf_counter
+    monkeypatch.setattr(render_mod.time, "perf_counter", lambda: 1000.0 * clock())
+    slow, _ = render_mod.render(scene, spp=40, progress=False, pass_rays=64 * 8)
+    assert calls[7:] == calls[:7] and np.array_equal(slow, image)
 
 
 def test_scene_errors_keep_their_cause(tmp_path, capsys):

@@ -27,7 +27,6 @@ see them at the same place. The driver writes each image as it arrives (EXR thro
 """
 import itertools
 import json
-import math
 import os
 import pathlib
 import re
@@ -99,7 +98,7 @@ def render_task(scene, view=None, integrator=None, spp=None, budgets=None):
         if integrator and integrator not in integrators:
             integrators[integrator] = render.make_integrator(integrator)
         image, _ = render.render(_built["scene"], integrator=integrators.get(integrator), spp=spp, seed=0,
-                                 progress=False, pass_budget_s=math.inf, sensor=sensor, where=_built["where"],
+                                 progress=False, sensor=sensor, where=_built["where"],
                                  max_hours=budgets.get("max_hours"), max_pixels=budgets.get("max_pixels"))
     except BaseException:
         _built.clear()   # a retry builds the scene again

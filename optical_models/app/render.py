@@ -2,12 +2,15 @@
 
 Rendering is split into passes with a progress bar; passes use distinct seeds and
 are averaged, which equals one render with the total sample count in expectation.
-The first pass has 1 spp (it pays the kernel compile and any grid solve), every
-later one at most ``pass_budget_s`` (2 s) of samples, so that SIGINT, which Python
-can only raise between passes, is answered within about one pass. The second
-pass's time gives an estimate: above ``max_hours`` (default ``MAX_RENDER_HOURS``,
-raised with ``--max-render-hours``) the render is refused, above ten minutes the
-estimate is printed (also with ``-q``).
+The split depends on the sample count and the film size only, never on time, so a
+seed gives the same image on every run and machine, serial or batch: the first pass
+has 1 spp (it pays the kernel compile and any grid solve), the second up to 4, every
+later one at most ``pass_rays`` (``PASS_RAYS``, 2^20) camera samples, so that SIGINT,
+which Python can only raise between passes, is answered within one pass (a few
+seconds on a 2-core CPU for the multiple-scattering rung). The second pass's time
+gives an estimate: above ``max_hours`` (default ``MAX_RENDER_HOURS``, raised with
+``--max-render-hours``) the render is refused, above ten minutes the estimate is
+printed (also with ``-q``).
 
 ``check_scene`` runs before any pass: a sensor, a film of at least 1x1 and at most
 ``MAX_PIXELS`` (``--max-pixels``), a sample count >= 1, and Mitsuba's own media
@@ -38,6 +41,7 @@ def _input_error_in(e):
 MAX_RENDER_HOURS = 2.0      # estimated render time above which a render is refused
 MAX_PIXELS = 8192 * 8192    # film pixels above which a render is refused
 WARN_SECONDS = 600.0        # estimated render time above which the estimate is printed
+PASS_RAYS = 1 << 20         # camera samples (spp x pixels) of a pass after the second
 
 
 def check_scene(scene, where="scene", max_pixels=None, sensor=None):
@@ -69,14 +73,14 @@ def check_scene(scene, where="scene", max_pixels=None, sensor=None):
                 validate_values(quantity, values if values.ndim == 4 else np.atleast_1d(values).ravel(), label)
 
 
-def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_budget_s=2.0, max_hours=None,
+def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_rays=PASS_RAYS, max_hours=None,
            max_pixels=None, where="scene", sensor=None):
     """Render ``sensor`` (default: the scene's first); see ``_render``. An InputError raised by a plugin
     during rendering (wrapped by Dr.Jit's custom operation) is re-raised as itself.
     ``where`` names the scene (its file) in error messages."""
     try:
         check_scene(scene, where, max_pixels, sensor)
-        return _render(scene, integrator, spp, seed, progress, pass_budget_s,
+        return _render(scene, integrator, spp, seed, progress, pass_rays,
                        MAX_RENDER_HOURS if max_hours is None else max_hours, where, sensor or scene.sensors()[0])
     except Exception as e:
         cause = _input_error_in(e)
@@ -90,7 +94,7 @@ def render(scene, integrator=None, spp=None, seed=0, progress=True, pass_budget_
         raise InputError(text) from None
 
 
-def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, where, sensor):
+def _render(scene, integrator, spp, seed, progress, pass_rays, max_hours, where, sensor):
     """Render ``sensor``; returns (image [h,w,C] float32, seconds).
 
     With a progress bar when the estimated total time exceeds a few seconds.
@@ -108,10 +112,12 @@ def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, wh
         return np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=seed + done),
                         np.float64) * k
 
+    w, h = (int(n) for n in sensor.film().crop_size())
+    chunk = max(1, int(pass_rays) // (w * h))
     t0 = time.perf_counter()
     acc, done = samples(1, 0), 1   # 1 spp: the kernel compile (and a grid solve) in the shortest pass
-    if done < total:   # a warm pass within the budget (the first's time is an upper bound) gives the estimate
-        k = int(max(1, min(total - done, 4, pass_budget_s / max(time.perf_counter() - t0, 1e-9))))
+    if done < total:   # a short warm pass gives the estimate
+        k = min(total - done, 4, chunk)
         t1 = time.perf_counter()
         acc += samples(k, done)
         done, per_spp = done + k, (time.perf_counter() - t1) / k
@@ -124,7 +130,6 @@ def _render(scene, integrator, spp, seed, progress, pass_budget_s, max_hours, wh
         if estimate > WARN_SECONDS:
             print("optical-models: warning: %d spp will take about %.0f s (%.3g s per sample)"
                   % (total, estimate, per_spp), file=sys.stderr)
-        chunk = int(max(1, min(total - done, pass_budget_s / max(per_spp, 1e-9))))
         bar = None
         if progress and per_spp * (total - done) > 3.0:
             from tqdm import tqdm
