@@ -94,31 +94,36 @@ def _normalised_lobe(phase, dirs, weights, d):
 
 @functools.lru_cache(maxsize=8)
 def _wavefronts(shape, signs):
-    """The sweep layout: cell (f_u, f_v, f_w) of wavefront s = f_u + f_v + f_w in slot [s, f_u, f_v].
+    """Per direction-octant sign triple: cell, upwind-neighbour and boundary-face index tables.
 
-    f_a is the cell's coordinate along axis a counted in each direction's upwind order (signs: one sign
-    triple per direction), w the longest axis (fewest empty slots), u, v the others.  Returns
-    gather [W, K, nu·nv] (into [K·(N+1)]: direction k's cells, N its zero slot), back [K, N] (into
-    [W·K·nu·nv]: where each cell's value lands) and the axes (u, v, w)."""
+    Returns idx [W, M] (padding N+1), up [3, W, M] (outside/padding -> N, a zero slot) and
+    out [3, N] (1 where the downwind face along that axis is on the grid boundary).
+    """
     nz, ny, nx = shape
-    n, size = nx * ny * nz, (nx, ny, nz)
-    w = int(np.argmax(size))
-    u, v = (a for a in range(3) if a != w)
-    nu, nv, nw = size[u], size[v], size[w]
+    n = nx * ny * nz
     iz, iy, ix = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
     pos = [ix.ravel(), iy.ravel(), iz.ravel()]
-    nslot, K = (nx + ny + nz - 2) * nu * nv, len(signs)
-    gather = np.empty((K, nslot), np.int32)
-    back = np.empty((K, n), np.int32)
-    for k, sg in enumerate(signs):
-        f = [p if s > 0 else size[a] - 1 - p for a, (p, s) in enumerate(zip(pos, sg))]
-        wave = f[0] + f[1] + f[2]
-        slot = (wave * nu + f[u]) * nv + f[v]
-        gather[k] = k * (n + 1) + n
-        gather[k, slot] = k * (n + 1) + np.arange(n)
-        back[k] = (wave * K + k) * nu * nv + f[u] * nv + f[v]
-    gather = gather.reshape(K, -1, nu * nv).transpose(1, 0, 2)
-    return np.ascontiguousarray(gather), back, (u, v, w), (nu, nv, nw)
+    size = (nx, ny, nz)
+    f = [p if s > 0 else size[a] - 1 - p for a, (p, s) in enumerate(zip(pos, signs))]
+    wave = f[0] + f[1] + f[2]
+    nw = nx + ny + nz - 2
+    m = max(np.bincount(wave, minlength=nw))
+    idx = np.full((nw, m), n + 1, np.int32)
+    for s in range(nw):
+        cells = np.nonzero(wave == s)[0]
+        idx[s, :len(cells)] = cells
+    up = np.full((3, nw, m), n, np.int32)
+    stride = (1, nx, nx * ny)
+    out = np.zeros((3, n), np.float32)
+    for a in range(3):
+        nb = pos[a] - signs[a]
+        ok = (nb >= 0) & (nb < size[a])
+        upa = np.where(ok, np.arange(n) - signs[a] * stride[a], n)
+        valid = idx < n
+        up[a] = np.where(valid, upa[np.minimum(idx, n - 1)], n)
+        dn = pos[a] + signs[a]
+        out[a] = ((dn < 0) | (dn >= size[a])).astype(np.float32)
+    return idx, up, out
 
 
 def _theta(x):
@@ -149,63 +154,41 @@ def exponential_closure(x, lam):
     return 1.0 - R - _theta(x) * x * R
 
 
-def _to_layout(a, gather, dims, pad):
-    """a [K, N, ..., C] (per direction and cell) -> [W, K, nu, nv, ..., C] in the sweep layout, empty slots = pad."""
-    K, n = a.shape[:2]
-    a = jnp.concatenate([a, jnp.broadcast_to(jnp.asarray(pad, a.dtype), (K, 1) + a.shape[2:])], 1)
-    out = a.reshape((K * (n + 1),) + a.shape[2:])[gather]
-    return out.reshape(gather.shape[:2] + dims[:2] + a.shape[2:])
+def _sweep_one(q, sig, idx, up, c, qf, slope, sign):
+    """One direction: q [N, C] source, sig [N, C], c [3] = |Ω_a|/Δ_a, sign [3] of Ω; qf [N, C] the part
+    of q that varies as e^(-slope_a·i_a) across the cells (slope [3, N, C], i_a the cell coordinate
+    along axis a: the lights' first-collision source), closed by ``exponential_closure``;
+    returns psi, outflows [3, N, C]."""
+    n, nc = q.shape
+    pad = jnp.zeros((2, nc), q.dtype)
+    q = jnp.concatenate([q, pad])
+    sig = jnp.concatenate([sig, pad])
+    x = sig[None] / c[:, None, None]                                # [3, N+2, C]
+    th = _theta(x)
+    rf = jnp.concatenate([jnp.where(sig[:n] > 0, qf / jnp.where(sig[:n] > 0, sig[:n], 1.0), 0.0), pad])
+    lam = jnp.clip(-sign[:, None, None] * jnp.concatenate([slope, jnp.zeros((3, 2, nc), q.dtype)], 1), -30.0, 30.0)
+    beta = exponential_closure(x, lam) * rf[None]                   # [3, N+2, C]: beta·qf/tau
 
+    def step(carry, s):
+        psi, out = carry
+        cells = idx[s]
+        inflow = jnp.stack([out[a, up[a, s]] for a in range(3)])      # [3, M, C]
+        t = th[:, cells]
+        ca = c[:, None, None] / t
+        b = beta[:, cells]
+        val = (q[cells] + jnp.sum(ca * (inflow + b), 0)) / (sig[cells] + jnp.sum(ca, 0))
+        o = jnp.maximum((val[None] - (1 - t) * inflow - b) / t, 0.0)
+        return (psi.at[cells].set(val), out.at[:, cells].set(o)), None
 
-def sweep_coefficients(sig, qf, slope, c, sign, gather, axes, dims):
-    """What a sweep needs besides its source, per direction and cell, in the sweep layout (``_wavefronts``):
-    cf [W, K, nu, nv, 4, C] = (tau, 1/θ_u, 1/θ_v, 1/θ_w) and b [W, K, nu, nv, 3, C] = beta_a·qf/tau
-    (``exponential_closure``: the lights' first-collision source qf [K, N, C], falling as e^(-slope_a)
-    per cell, slope [3, N, C]); c [K, 3] = |Ω_a|/Δ_a, sign [K, 3] of Ω; axis order (u, v, w)."""
-    ax = list(axes)
-    x = sig[None, None] / c.T[ax][:, :, None, None]                   # [3, K, N, C]
-    r = 1.0 / _theta(x)
-    pos = sig > 0
-    rf = jnp.where(pos, qf / jnp.where(pos, sig, 1.0), 0.0)           # [K, N, C]
-    lam = jnp.clip(-sign.T[ax][:, :, None, None] * slope[ax][:, None], -30.0, 30.0)
-    b = exponential_closure(x, lam) * rf[None]
-    K = c.shape[0]
-    cf = jnp.concatenate([jnp.broadcast_to(sig, (1, K) + sig.shape), r])  # [4, K, N, C]
-    empty = np.asarray([0.0, 2.0, 2.0, 2.0])[:, None]                 # empty slots: tau 0, θ 1/2 (never read)
-    return _to_layout(jnp.moveaxis(cf, 0, 2), gather, dims, empty), _to_layout(jnp.moveaxis(b, 0, 2), gather, dims, 0.0)
+    init = (jnp.zeros((n + 2, nc), q.dtype), jnp.zeros((3, n + 2, nc), q.dtype))
+    (psi, out), _ = jax.lax.scan(step, init, jnp.arange(idx.shape[0]))
+    return psi[:n], out[:, :n]
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
-def _sweep(dims, q, b, cf, gather, back, c):
-    """All directions, one wavefront per step: q [K, N, C] source, (b, cf) from ``sweep_coefficients``,
-    c [K, 3] = |Ω_a|/Δ_a in axis order (u, v, w).  Returns psi [K, N, C] and the outflow through the
-    grid's downwind faces, per axis (u, v, w) and direction, [3, K, C]."""
-    nu, nv, nw = dims
-    K, n, nc = q.shape
-    qs = _to_layout(q, gather, dims, 0.0)                            # [W, K, nu, nv, C]
-    cc = [c[:, a, None, None, None] for a in range(3)]
-    I, J = np.arange(nu)[:, None], np.arange(nv)[None, :]
-
-    def step(carry, xs):
-        ou, ov, ow, esc = carry
-        s, qw, cw, bw = xs
-        inflow = (jnp.pad(ou[:, :-1], ((0, 0), (1, 0), (0, 0), (0, 0))),
-                  jnp.pad(ov[:, :, :-1], ((0, 0), (0, 0), (1, 0), (0, 0))), ow)
-        r = [cw[..., 1 + a, :] for a in range(3)]
-        ca = [cc[a] * r[a] for a in range(3)]
-        val = (qw + sum(ca[a] * (inflow[a] + bw[..., a, :]) for a in range(3))) / (cw[..., 0, :] + sum(ca))
-        kk = s - I - J
-        valid = ((kk >= 0) & (kk < nw))[None, :, :, None]
-        out = [jnp.where(valid, jnp.maximum(r[a] * (val - bw[..., a, :]) - (r[a] - 1.0) * inflow[a], 0.0), 0.0)
-               for a in range(3)]
-        edge = (np.broadcast_to(I == nu - 1, (nu, nv)), np.broadcast_to(J == nv - 1, (nu, nv)), kk == nw - 1)
-        esc = esc + jnp.stack([jnp.sum(jnp.where(edge[a][None, :, :, None], out[a], 0.0), (1, 2)) for a in range(3)])
-        return (out[0], out[1], out[2], esc), val
-
-    zero = jnp.zeros((K, nu, nv, nc), q.dtype)
-    init = (zero, zero, zero, jnp.zeros((3, K, nc), q.dtype))
-    (_, _, _, esc), ys = jax.lax.scan(step, init, (jnp.arange(qs.shape[0]), qs, cf, b))
-    return ys.reshape(-1, nc)[back], esc
+def _sweep(shape, q, sig, idx, up, c, qf, slope, sign):
+    """All directions: q, qf [K, N, C] -> psi [K, N, C], outflows [K, 3, N, C] (``_sweep_one``)."""
+    return jax.vmap(_sweep_one, in_axes=(0, None, 0, 0, 0, 0, None, 0))(q, sig, idx, up, c, qf, slope, sign)
 
 
 def _transmittances(medium, dirs):
@@ -218,7 +201,7 @@ def _transmittances(medium, dirs):
 def _spectral_radius(transport, args, like, steps=PROBE):
     """||K x|| / ||x|| after ``steps`` power iterations from a flat x, K x = Sweep(a·tau·P x) (no source):
     the asymptotic error reduction per source iteration (measured within 2% of it after 4 steps)."""
-    args = (jnp.zeros_like(args[0]), jnp.zeros_like(args[1])) + tuple(args[2:])
+    args = (jnp.zeros_like(args[0]),) + tuple(args[1:7]) + (jnp.zeros_like(args[7]),) + tuple(args[8:])
     x = jnp.ones_like(like) / np.sqrt(like.size)
     lam = 0.0
     for _ in range(steps):
@@ -237,22 +220,23 @@ def _spectral_radius(transport, args, like, steps=PROBE):
 #   0.999    154  0.97 s 2e-4    33  0.83 s 7e-6    441  30.7 s 4e-4       64  5.1 s 1e-5     0.97
 # (source iteration's change criterion stops early when rho -> 1: its error is ~ change/(1 - rho)).
 @functools.lru_cache(maxsize=8)
-def _transport(dims):
-    """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, b, a·tau, P, cf, gather, back, c): one source
-    iteration (b, cf: ``sweep_coefficients``; gather, back: ``_wavefronts``)."""
+def _transport(shape):
+    """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, a·tau, P, tau, idx, up, c, qf, slope, sign): one
+    source iteration (qf: the part of q0 with the exponential closure, ``_sweep_one``)."""
     def T(psi, args):
-        q0, b, scat, P, cf, gather, back, c = args
-        return _sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, gather, back, c)[0]
+        q0, scat, P, sig, idx, up, c, qf, slope, sign = args
+        return _sweep(shape, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), sig, idx, up, c, qf, slope,
+                      sign)[0]
     return T
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
-def _newton_krylov(dims, args, restart, max_sweeps, psi, tol):
+def _newton_krylov(shape, args, restart, max_sweeps, psi, tol):
     """Solve psi = T(psi) by Newton steps psi += (I - T')^-1 (T(psi) - psi) with GMRES (each matvec one
     linearised sweep).  T is affine but for the negative-flux fix-up, so one step usually suffices;
     stop when max|T(psi) - psi| <= tol·max|T(psi)|.  Returns (psi, sweeps incl. matvecs, ok)."""
     def T(p):
-        return _transport(dims)(p, args)
+        return _transport(shape)(p, args)
 
     def step(st):
         p, sweeps, _ = st
@@ -325,20 +309,20 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     q0 = scat[None] * q1 + emission.reshape(n, nc)[None]
     P = jnp.asarray(phase_matrix(phase, dirs, wts) * wts[None, :], jnp.float32)    # [K, K] incl. w_l
 
-    signs = tuple(tuple(int(v) for v in np.sign(dk)) for dk in dirs)
-    gather, back, axes, dims = _wavefronts(shape, signs)
-    gather, back = jnp.asarray(gather), jnp.asarray(back)
+    signs = [tuple(int(v) for v in np.sign(dk)) for dk in dirs]
+    tabs = [_wavefronts(shape, s) for s in signs]
+    idx = jnp.asarray(np.stack([t[0] for t in tabs]))
+    up = jnp.asarray(np.stack([t[1] for t in tabs]))
+    outmask = np.stack([t[2] for t in tabs])                                        # [K, 3, N]
     sp = np.asarray(medium.spacing)
-    c = np.abs(dirs) / sp[None, :]
-    cf, b = sweep_coefficients(sig, qf, slope, jnp.asarray(c, jnp.float32), jnp.asarray(np.sign(dirs), jnp.float32),
-                               gather, axes, dims)
-    cu = jnp.asarray(c[:, list(axes)], jnp.float32)                                  # [K, 3] in (u, v, w)
+    c = jnp.asarray(np.abs(dirs) / sp[None, :], jnp.float32)
+    sign = jnp.asarray(np.sign(dirs), jnp.float32)
 
-    transport = _transport(dims)
-    args = (q0, b, scat, P, cf, gather, back, cu)
+    transport = _transport(shape)
+    args = (q0, scat, P, sig, idx, up, c, qf, slope, sign)
     # forward solve on constants; the implicit adjoint of the last fixed-point step carries gradients
     cst = tuple(jax.lax.stop_gradient(v) for v in args)
-    psi = _sweep(dims, cst[0], cst[1], *cst[4:])[0]
+    psi = _sweep(shape, *cst[:1], sig, idx, up, c, *cst[7:])[0]
     scale = jnp.max(jnp.abs(psi)) + 1e-30
     rho = None
     if method == "auto":
@@ -354,19 +338,19 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
         else:
             steps, ok = 0, False
     else:
-        psi, steps, _ = _newton_krylov(dims, cst, restart, max(left - 1, 0), psi, tol)
+        psi, steps, _ = _newton_krylov(shape, cst, restart, max(left - 1, 0), psi, tol)
         ok = None
         if left > 0:           # one more source iteration: the verified result, and gradients
             psi = optx.fixed_point(transport, solver, psi, args, max_steps=1, throw=False, adjoint=adj).value
             steps = steps + 1
     q = q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi)
-    nxt, faces = _sweep(dims, q, b, cf, gather, back, cu)                            # faces [3 (u, v, w), K, C]
+    nxt, faces = _sweep(shape, q, sig, idx, up, c, qf, slope, sign)
     residual = jnp.max(jnp.abs(nxt - psi)) / jnp.maximum(jnp.max(jnp.abs(nxt)), 1e-30)
     if ok is None:
         ok = residual <= tol
     area = np.asarray([sp[1] * sp[2], sp[0] * sp[2], sp[0] * sp[1]])
-    flux = jnp.asarray((np.abs(dirs) * area[None, :])[:, list(axes)], jnp.float32)              # [K, 3]
-    escape = jnp.einsum("k,ka,akc->c", wj, flux, faces)
+    flux = jnp.asarray(np.abs(dirs)[:, :, None] * area[None, :, None] * outmask, jnp.float32)   # [K, 3, N]
+    escape = jnp.einsum("k,kan,kanc->c", wj, flux, faces)
     V = medium.voxel_volume
     fluence_c = jnp.einsum("k,knc->nc", wj, psi)
     total = fluence_c + direct.fluence.reshape(n, nc) + phi_sky
