@@ -371,7 +371,7 @@ class DiscreteOrdinates(GridSolverIntegrator):
     __doc__ = grid_doc("Discrete ordinates S_N (``dvr_discrete_ordinates``)", """\
      * - order
        - |int|
-       - N of the level-symmetric quadrature: 2, 4, 6 or 8 (Default: 4)
+       - N of the level-symmetric quadrature: 2, 4, 6, 8, 12 or 16 (Default: 4)
      * - method
        - |string|
        - ``auto``, ``source_iteration`` or ``gmres`` (Default: ``auto``)
@@ -381,11 +381,12 @@ by the delta-M truncated phase function (order N/2); the collided radiance's sph
 moments up to l = N/2 reach the gather. Ray effects at low order in thin media (a warning says so).
 """)
     name = "dvr_discrete_ordinates"
-    orders, default_order, default_tol, default_max_iter = (2, 4, 6, 8), 4, 1e-4, 200
+    orders, default_order, default_tol, default_max_iter = (2, 4, 6, 8, 12, 16), 4, 1e-4, 200
     methods = ("auto", "source_iteration", "gmres")
 
     def angular(self):
-        return self.order // 2, self.order // 2    # LQn integrates Y_lm·Y_l'm' exactly up to l = N/2
+        # LQn integrates Y_lm·Y_l'm' up to l = N/2 exactly for N <= 8, to 4e-3 at N = 12, 16 (solvers/quadrature.py)
+        return self.order // 2, self.order // 2
 
     def solve(self, gm, lights, phase):
         from optical_models.solvers.ordinates import solve_ordinates
