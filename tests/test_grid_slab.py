@@ -101,6 +101,19 @@ def test_disort1_thick_ordinates_first_collision_closure():
     assert abs(err) < 0.03, err
 
 
+def test_disort1_thick_s12_within_two_percent(single_scatter_errors):
+    """Issue 13's target, R(mu = 1) within 2% at nz <= 64, met by the angular order: S12 at nz 32 on one
+    lateral voxel 1000 thicknesses wide (a 1D solve, as benchmarks/grid_slab.py runs it) measured -1.10%
+    (nz 64: -1.66%; S16 -0.56 / -1.17%; S8 -2.15 / -2.59%, which fails). Tolerance 2%."""
+    need("dvr_discrete_ordinates")
+    integ = dict(type="dvr_discrete_ordinates", order=12, resolution="1 1 32", step_size=THICK_STEP,
+                 max_steps=10 ** 7)
+    m, _ = slab.slab_radiance(integ, *THICK, None, 0.1, 1.0, spp=1, size=4, width=1000.0, medium=dvr(*THICK))
+    err = m / slab.DISORT1[THICK][1.0] - 1
+    assert abs(single_scatter_errors["thick"]) > 0.02
+    assert abs(err) < 0.02, err
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mu", [0.1, 0.5, 1.0])
 def test_disort1_thick_s8_fine(single_scatter_errors, mu):
