@@ -62,13 +62,15 @@ FLUX_SPP, FLUX_BATCHES = 8192, 8  # meter direction sampling, fixed seeds. Measu
 # se 0.07%, T -0.49%, se 0.17%)
 # (label, plugin, params, per case: "all" of its nz, "first" only, or absent). S2/S6 at one nz keep
 # the run shorter (the harness re-solves for every measurement); S8 runs at every nz (the MCML
-# target is S8 at nz <= 32).
+# target is S8 at nz <= 32); S12 and S16 on the thick case only (its R(mu=1) is limited by the order).
 ALL = {"thin": "all", "thick": "all", "mcml": "all"}
 SERIES = [("zonal", "dvr_zonal", {}, ALL),
           ("S2", "dvr_discrete_ordinates", {"order": 2}, {"thin": "first", "thick": "first"}),
           ("S4", "dvr_discrete_ordinates", {"order": 4}, ALL),
           ("S6", "dvr_discrete_ordinates", {"order": 6}, {"thin": "first", "thick": "first"}),
           ("S8", "dvr_discrete_ordinates", {"order": 8}, ALL),
+          ("S12", "dvr_discrete_ordinates", {"order": 12}, {"thick": "all"}),
+          ("S16", "dvr_discrete_ordinates", {"order": 16}, {"thick": "all"}),
           ("P1", "dvr_pn", {"order": 1}, ALL),
           ("P3", "dvr_pn", {"order": 3}, ALL)]
 # (case, series label, [(width, lateral)]) at the case's second nz, last measurement only
