@@ -20,7 +20,7 @@ def cube(n=6, tau=0.5, albedo=0.8, **kw):
     return grid.GridMedium(np.full((n, n, n), tau), albedo, 0.0, (1.0, 1.0, 1.0), **kw)
 
 
-@pytest.mark.parametrize("order", [2, 4, 6, 8])
+@pytest.mark.parametrize("order", [2, 4, 6, 8, 12, 16])
 def test_quadrature_and_phase_matrix(order):
     dirs, w = ordinates.level_symmetric(order)
     assert len(w) == order * (order + 2)
@@ -77,8 +77,9 @@ def test_agrees_with_zonal_and_converges_with_order(zonal_ref):
     """Multiple scattering of an isotropic homogeneous 8^3 cube (tau 0.5/voxel, albedo 0.8).
     Measured |S_N - zonal| max / zonal max: S2 0.125, S4 0.059, S8 0.033; means: S2 -7.7%,
     S4 -3.5%, S8 -2.0% (-6.2 / -2.0 / -0.5% before the sweep closed the first-collision source's
-    exponential profile in each cell: zonal, like the old sweep, takes that source uniform in the
-    cell, which puts the mean +2.5% above the grid-converged S8 value; test_grid_convergence_of_the_mean)."""
+    exponential profile in each cell, while zonal took that source uniform in the cell, +2.5% above the
+    grid-converged S8 mean; test_grid_convergence_of_the_mean). With zonal's source at its centroid
+    (zonal.dipole_transfer) S8 - zonal: mean -0.14%, max 0.035. Tolerance: mean 1.5%, max 0.045."""
     m, ms_z = zonal_ref
     ms = {}
     for order in (2, 4, 8):
@@ -86,7 +87,7 @@ def test_agrees_with_zonal_and_converges_with_order(zonal_ref):
         assert s.converged and s.radiance.shape == (order * (order + 2), 8, 8, 8, 1)
         ms[order] = np.asarray(s.scatter - s.direct)
     err = {k: np.abs(v - ms_z).max() / ms_z.max() for k, v in ms.items()}
-    assert err[8] < 0.045 and abs(ms[8].mean() / ms_z.mean() - 1) < 0.03
+    assert err[8] < 0.045 and abs(ms[8].mean() / ms_z.mean() - 1) < 0.015
     assert err[8] < err[4] < err[2]
     assert np.abs(ms[4] - ms[8]).max() < np.abs(ms[2] - ms[8]).max()
 

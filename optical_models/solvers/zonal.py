@@ -43,6 +43,14 @@ balance_factors finds d with d_i (G d)_i = b_i and the solve uses F' = D F D (sy
 conservative, matrix-free for the clustered operator): the furnace is exact to the solve
 tolerance (5e-5 at tau·l = 1) and the lit cube's and smoke's errors against Monte Carlo drop.
 
+First-collision source.  The lights' first scattering a·tau·phi_d/4π falls across a voxel as the beam
+does, e^(-s_a·u) along each axis (s_a ``grid.first_collision_slopes``), while F takes the emitter uniform
+in voxel j.  Its first transfer is corrected to first order in the centroid offset δ_a
+(``harmonics.source_displacement``, as P-N places it): E' = E + a·Σ_a D^a (δ_a·E1), D^a the central
+difference of F in the source position (``dipole_transfer``), with the balanced F of the solve.
+Measured (8³ cube, tau 0.5 per voxel, albedo 0.8, sun (0.3, 0.2, -1)): mean multiple scattering
+0.011509 -> 0.011297 (S8, grid-converged at 8³ and 16³: 0.011282; tests/test_ordinates.py).
+
 The pair formulas are in ``zonal_factors``; this module assembles F (dense or clustered),
 balances it and solves eq16.
 """
@@ -58,6 +66,7 @@ import optimistix as optx
 
 from optical_models.errors import InputError
 from . import grid, krylov
+from .harmonics import source_displacement
 from .zonal_factors import far_pair, near_class, near_form_factor, self_collision
 
 DENSE_MAX = 4096          # 16³ voxels: F is 4096² float32 = 64 MB per channel
@@ -237,6 +246,47 @@ def balance_factors(apply, tau, escape, tol=BALANCE_TOL, max_iter=BALANCE_MAX_IT
     return out.value, out.stats["num_steps"], out.result == optx.RESULTS.successful
 
 
+# ---------------------------------------------------------------- first-collision dipole
+
+def _shift(v, axis, step):
+    """v [z, y, x] moved by ``step`` (+-1) cells along ``axis`` (0 x, 1 y, 2 z), zero where it enters."""
+    ax = 2 - axis
+    v = jnp.moveaxis(v, ax, 0)
+    pad = jnp.zeros_like(v[:1])
+    v = jnp.concatenate([pad, v[:-1]]) if step > 0 else jnp.concatenate([v[1:], pad])
+    return jnp.moveaxis(v, 0, ax)
+
+
+def _clamped_neighbour(v, axis, step):
+    """v at the neighbour cell ``step`` along ``axis`` of each cell, the cell itself past the grid's face."""
+    ax = 2 - axis
+    n = v.shape[ax]
+    idx = np.clip(np.arange(n) + step, 0, n - 1)
+    return jnp.take(v, jnp.asarray(idx), axis=ax)
+
+
+def dipole_transfer(apply, y, shape):
+    """Σ_j Σ_a D^a_ij y_aj: the first-order change of the intercepted flux F·E1 when the lights' first-
+    collision source of each voxel j sits at its centroid, offset y_a/E1_j cells along axis a (y [3, N]).
+    D^a_ij = (F(j+e_a -> i) - F(j-e_a -> i))/2, the central difference of F in the source position;
+    past the grid's face (j±e_a outside) the translated pair F(j -> i∓e_a) stands in for it (the receiver
+    clamped to the grid), so the flux a top voxel's raised source would send upwards escapes.  The self
+    term's first-order change is 0 (a symmetric box), the face neighbours' ±(F_self - F(2e))/2."""
+    out = 0.0
+    for a in range(3):
+        v = y[a].reshape(shape)
+        if shape[2 - a] == 1:
+            continue
+        ones = jnp.ones(shape)
+        face_hi, face_lo = 1 - _shift(ones, a, -1), 1 - _shift(ones, a, 1)    # last / first layer along a
+        up = apply(_shift(v, a, 1).reshape(-1)) \
+            + _clamped_neighbour(apply((face_hi * v).reshape(-1)).reshape(shape), a, -1).reshape(-1)
+        down = apply(_shift(v, a, -1).reshape(-1)) \
+            + _clamped_neighbour(apply((face_lo * v).reshape(-1)).reshape(shape), a, 1).reshape(-1)
+        out = out + 0.5 * (up - down)
+    return out
+
+
 # ---------------------------------------------------------------- solve
 
 def _spectral_radius(apply, a, n, iters=12):
@@ -267,14 +317,15 @@ def _operator(sigma, esc, spacing, far_field, block):
 
 
 def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", far_field="auto",
-                block=2, sky_directions=64, rho_switch=0.9, balance=True):
+                block=2, sky_directions=64, rho_switch=0.9, balance=True, centroid=True):
     """Solve eq16 per channel; returns a grid.Solution (isotropic: scatter = g - C·tau).
 
     method: 'auto' (fixed point while the spectral radius of a·F < rho_switch, else GMRES),
     'fixed_point' or 'gmres'.  far_field: 'dense' (≤ DENSE_MAX voxels), 'clustered' or 'auto'.
     balance: scale F to exact conservation (balance_factors) against the escape probability of
     the same ``sky_directions`` quadrature that gives the sky's first scattering in E; False
-    keeps the raw form factors.  Solution.info: 'balance_iterations', 'balance_max_deviation'
+    keeps the raw form factors.  centroid: the lights' first-collision source at its centroid in each
+    voxel (``dipole_transfer``); False takes it uniform in the voxel.  Solution.info: 'balance_iterations', 'balance_max_deviation'
     (max |d - 1|: how far the raw form factors were from conservative), per channel.
     """
     if method not in ("auto", "fixed_point", "gmres"):
@@ -302,6 +353,10 @@ def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", f
     sig, alb = medium.sigma_t, medium.albedo
     emission = medium.emission * sig
     E = emission + alb * sig * phi / (4 * np.pi)
+    dip = None
+    if direct.components and centroid:       # the lights' first-collision source at its centroid (cells)
+        dip = source_displacement(direct, alb * sig, medium.spacing, medium.shape) \
+            / (4 * np.pi * np.asarray(medium.spacing, np.float32)[:, None, None, None, None])
     gs, iters, res, conv, used, ops = [], [], [], [], [], []
     for c in range(medium.channels):
         same = [k for k in range(c) if grid.concrete(sig) and np.array_equal(sig[..., k], sig[..., c])]
@@ -310,6 +365,8 @@ def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", f
         apply = ops[c][0]
         a = alb[..., c].reshape(-1)
         e = E[..., c].reshape(-1)
+        if dip is not None:
+            e = e + a * dipole_transfer(apply, dip[..., c].reshape(3, -1), medium.shape)
         m = method
         if m == "auto":
             rho = _spectral_radius(apply, a, n)
