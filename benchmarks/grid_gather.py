@@ -11,11 +11,14 @@ can only match single scattering if the lookup is nearly free. Scene: the HG cub
 corners), ``--rounds`` rounds of warm renders are timed side by side in this one process
 (single scattering, stochastic, trilinear, interleaved; mi.render + dr.eval + dr.sync_thread,
 the first render of each compiled and excluded) and the medians compared: ratio = median
-grid render / median single-scatter render of the same scene.
+grid render / median single-scatter render of the same scene, by wall time (``ratio``) and by
+the process's CPU time (``cpu_ratio``: Python's tracing and Dr.Jit's worker threads; less
+disturbed by other processes on a shared machine than wall time).
 
 Profile per configuration (Dr.Jit kernel history of one warm render): kernels launched, the
-largest kernel's IR operation count, texture channels (stored; Dr.Jit pads a texel to the next
-power of two and fetches it as one packet) and texels fetched per lookup. noise_rel_l2: each
+largest kernel's IR operation count (static: the per-segment work outside the step loop counts
+as much as the per-step work inside it), texture channels (stored), the packets the stochastic
+lookup fetches per texel (``grid_gather.packets``) and texels fetched per lookup. noise_rel_l2: each
 image's noise at ``--spp`` (relative L2 difference of the last two rounds' images over sqrt 2);
 added_noise = sqrt(noise_stochastic² - noise_trilinear²), the noise the stochastic lookup adds.
 
@@ -23,12 +26,14 @@ Run:  python -m benchmarks.grid_gather [--resolution 16] [--spp 16] [--rounds 5]
 Writes benchmarks/results/grid_gather.json and benchmarks/charts/grid_gather.png.
 """
 import argparse
+import time
 import warnings
 
 import numpy as np
 
 from benchmarks import grid_solvers
 from benchmarks.common import save_chart, subplots, write_results
+from integrators.grid_gather import packets
 from optical_models.app import bench
 
 MODELS = [("S4", "dvr_discrete_ordinates", {"order": 4}), ("S8", "dvr_discrete_ordinates", {"order": 8}),
@@ -63,43 +68,49 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
     integ = mi.load_dict(dict(type=model, resolution=resolution, **params))
 
     def render(kind, seed):                 # one solve serves both gathers: only the march is rebuilt
-        if kind == "single_scatter":
-            return grid_solvers.timed_render(sc, ss, spp, seed)
-        if integ.stochastic != (kind == "stochastic"):
+        if kind != "single_scatter" and integ.stochastic != (kind == "stochastic"):
             integ.stochastic, integ._cache = kind == "stochastic", (None, None)
-        return grid_solvers.timed_render(sc, integ, spp, seed)
+            grid_solvers.timed_render(sc, integ, spp, seed)     # the rebuilt march's first render: not timed
+        cpu = time.process_time()
+        img, wall = grid_solvers.timed_render(sc, ss if kind == "single_scatter" else integ, spp, seed)
+        return img, wall, time.process_time() - cpu
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         solve = render(GATHERS[0], 0)[1]
         for k in GATHERS[1:] + ("single_scatter",):
             render(k, 0)
         times = {k: [] for k in ("single_scatter",) + GATHERS}
+        cpu = {k: [] for k in times}
         images = {k: [] for k in times}
         for r in range(rounds):
             for k in times:
-                img, t = render(k, 1 + r)
+                img, t, c = render(k, 1 + r)
                 times[k].append(t)
+                cpu[k].append(c)
                 images[k] = images[k][-1:] + [img]
         prof = {}
         for k in times:
             render(k, 99)
             prof[k] = kernels(lambda: render(k, 99))
     med = {k: float(np.median(v)) for k, v in times.items()}
-    g0 = integ
-    channels = int(g0.radiance.shape[-1])
+    med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
+    channels = int(integ.radiance.shape[-1])
     row = {"solver": label, "model": model, "params": dict(params, resolution=resolution), "albedo": albedo_name,
-           "first_render_s": solve, "solve_s": float(g0.solution.solve_time), "texture_channels": channels,
-           "texture_channels_padded": 1 << (channels - 1).bit_length(), "times_s": times, "median_s": med,
+           "first_render_s": solve, "solve_s": float(integ.solution.solve_time), "texture_channels": channels,
+           "packets": [n for _, n in packets(integ.radiance)], "times_s": times, "median_s": med,
+           "cpu_s": cpu, "median_cpu_s": med_cpu,
            "ratio": {g: med[g] / med["single_scatter"] for g in GATHERS},
+           "cpu_ratio": {g: med_cpu[g] / med_cpu["single_scatter"] for g in GATHERS},
            "kernels": {k: {"launched": n, "max_ops": ops} for k, (n, ops) in prof.items()},
            "texels_per_lookup": {"stochastic": 1, "trilinear": 8},
            "noise_rel_l2": {k: bench.rel_l2(*v) / np.sqrt(2) for k, v in images.items()}}
     row["added_noise"] = float(np.sqrt(max(row["noise_rel_l2"]["stochastic"] ** 2 - row["noise_rel_l2"]["trilinear"] ** 2, 0)))
-    log("%-5s %-4s solve %6.1f s  ss %.3f s  stochastic %.3f s (x%.2f)  trilinear %.3f s (x%.2f)  "
-        "channels %d->%d  ops %d / %d / %d  noise %.4f" % (
+    log("%-5s %-4s solve %6.1f s  ss %.3f s  stochastic %.3f s (x%.2f, cpu x%.2f)  trilinear %.3f s (x%.2f, "
+        "cpu x%.2f)  channels %d -> %s  ops %d / %d / %d  noise %.4f" % (
             label, albedo_name, row["solve_s"], med["single_scatter"], med["stochastic"], row["ratio"]["stochastic"],
-            med["trilinear"], row["ratio"]["trilinear"], channels, row["texture_channels_padded"],
-            *(row["kernels"][k]["max_ops"] for k in times), row["added_noise"]))
+            row["cpu_ratio"]["stochastic"], med["trilinear"], row["ratio"]["trilinear"], row["cpu_ratio"]["trilinear"],
+            channels, "+".join(map(str, row["packets"])), *(row["kernels"][k]["max_ops"] for k in times),
+            row["added_noise"]))
     dr.flush_kernel_cache()
     dr.flush_malloc_cache()
     return row
@@ -140,7 +151,8 @@ def main(argv=None):
     result = dict(bench.bench_metadata(a.size, False), loadavg_start=load, size=a.size, resolution=a.resolution,
                   spp=a.spp, rounds=a.rounds, rows=rows,
                   timing="median over rounds of warm mi.render + dr.eval + dr.sync_thread, interleaved "
-                         "single scatter / stochastic / trilinear in one process")
+                         "single scatter / stochastic / trilinear in one process; wall (ratio) and process CPU "
+                         "time (cpu_ratio)")
     write_results("grid_gather", result)
     chart(result)
 

@@ -1,10 +1,11 @@
 """The grid solvers' final gather: S_ms(X, ω) looked up from the solve's moments in the march.
 
-``GridScatter`` is a source term of the ray-march core (``terms``): per march sample, one texture
-lookup of all channels' spherical-harmonic moments (one multi-channel ``mi.Texture3f``, which
-Dr.Jit pads per texel to the next power of two and fetches as one packet), the basis
-``dr.sh_eval(ω)`` once for all channels, and the medium's phase function toward each forward-peak
-light. The default lookup is stochastic trilinear filtering (one texel instead of eight).
+``GridScatter`` is a source term of the ray-march core (``terms``). What depends only on the ray
+direction is evaluated once per ray segment (``along``, before the step loop): the basis
+``dr.sh_eval(ω)`` and the phase function toward each directional forward-peak light. Per march
+sample it is one lookup of all channels' moments and a dot product with that basis. The default
+lookup is stochastic trilinear filtering: one texel, drawn from the step's shared 2D sample
+(``march.Context.next_2d``, single scattering's emitter sample), instead of eight.
 Its cost against ``dvr_single_scatter``: ``python -m benchmarks.grid_gather`` (results/grid_gather.json).
 """
 import drjit as dr
@@ -18,47 +19,131 @@ class GridScatter:
     """Source term S_ms(X, ω) = a(X)·tau(X)·(Σ_k v_k(X)·Y_k(ω) + Σ_j p(ω, ω_j)·v_j(X)) >= 0: lookup over
     ``bbox`` of the moments v_k of the multiply scattered radiance and of the forward-peak fluence v_j
     of the ``peaks`` lights (``delta_m.source_moments``: [z, y, x, C·(order+1)² + C·J]),
-    Y_k = dr.sh_eval(ω, order) once per sample for all channels, p the medium's own phase function
-    toward light j, times the full-resolution a·tau; ω = wi, the direction the light propagates
-    towards the sensor.
+    Y_k = dr.sh_eval(ω, order), p the medium's own phase function toward light j, times the
+    full-resolution a·tau; ω = wi, the direction the light propagates towards the sensor.
 
-    ``stochastic`` (``gather = "stochastic"``): stochastic trilinear filtering. The nearest texel to
-    X + (u - 1/2)/res, u uniform in [0, 1)³, is texel i with probability equal to its trilinear
-    weight at X (per axis: floor(x + u - 1/2) = i0 + 1 with probability frac(x - 1/2); the clamped
-    border likewise), so the expected lookup is the trilinear one, with one texel fetched instead of
-    eight. Otherwise the deterministic trilinear lookup."""
+    Per segment (``along``): Y_k(ω), and p(ω, ω_j) of the directional lights j (ω_j fixed; the
+    phase functions the solvers take, ``grid_scene.phase_spec``, do not vary in space). In the
+    derivative passes p(ω, ω_j) stays per sample, where derivatives reach the phase function's
+    parameters. Point lights' p(ω, ω_j) varies along the ray: per sample.
+
+    ``stochastic`` (``gather = "stochastic"``): stochastic trilinear filtering. With X the sample in
+    texel units (texel centres at integers), per axis the texel floor(X) + 1 is taken with
+    probability frac(X), else floor(X) (clamped to the grid), so texel i is drawn with its trilinear
+    weight at X and the expected lookup is the trilinear one, with one texel fetched instead of
+    eight. The draws: x from u, y from v of the step's 2D sample (u, v), z from u rescaled after
+    the x draw (u/frac or (u - frac)/(1 - frac): uniform and independent of the x draw). The sample
+    is shared with single scattering's emitter sample: the two terms are correlated, each is
+    unbiased, so their sum is too. Otherwise the deterministic trilinear lookup."""
 
     def __init__(self, radiance, bbox, channels, order, peaks=(), stochastic=True):
-        mode = dr.FilterMode.Nearest if stochastic else dr.FilterMode.Linear
+        from optical_models.solvers.grid import DirectionalLight
+        self.channels, self.order, self.stochastic = channels, order, stochastic
+        self.nsh = (order + 1) ** 2
         with dr.resume_grad():   # the march may be built under suspend_grad (a primal pass)
-            self.texture = mi.Texture3f(radiance, use_accel=False, filter_mode=mode)
-        self.channels, self.order, self.peaks, self.stochastic = channels, order, list(peaks), stochastic
-        self.texel = [1.0 / n for n in radiance.shape[:3][::-1]]     # x, y, z
+            if stochastic:
+                self.packets = packets(radiance)
+            else:
+                self.texture = mi.Texture3f(radiance, use_accel=False, filter_mode=dr.FilterMode.Linear)
+        self.directional, self.points = [], []      # (j, toward the light: -its direction / its position)
+        for j, light in enumerate(peaks):
+            if isinstance(light, DirectionalLight):
+                d = np.asarray(light.direction, np.float64)
+                self.directional.append((j, [-float(c) for c in d / np.linalg.norm(d)]))
+            else:
+                self.points.append((j, [float(c) for c in np.ravel(light.position)]))
+        self.res = [int(n) for n in radiance.shape[:3][::-1]]       # x, y, z
+        lo, ext = np.array(bbox.min, np.float64), np.array(bbox.extents(), np.float64)
+        self.scale = [float(n / e) for n, e in zip(self.res, ext)]   # X = p·scale + offset, texel units
+        self.offset = [float(-l * n / e - 0.5) for l, n, e in zip(lo, self.res, ext)]
         to_world = mi.ScalarAffineTransform4f().translate(bbox.min).scale(bbox.extents())
         self.to_local = mi.AffineTransform4f(to_world.inverse())
         self.bbox = mi.BoundingBox3f(mi.Point3f(bbox.min), mi.Point3f(bbox.max))
 
+    def along(self, ctx, p, wi, medium, active):
+        """This term along one segment of propagation direction ω = wi from p: its per-ray factors
+        evaluated once (class docstring); returns the per-sample source term."""
+        w = dr.normalize(mi.Vector3f(dr.detach(wi)))
+        fixed = {}
+        if ctx.mode == dr.ADMode.Primal:
+            fixed = {j: _terms.phase_value(ctx, medium, mi.Point3f(dr.detach(p)), w, mi.Vector3f(wo), active)
+                     for j, wo in self.directional}
+        return _Along(self, dr.sh_eval(w, self.order), w, fixed)
+
     def __call__(self, ctx, p, wi, sigma_t, albedo, emission, medium, active):
-        from optical_models.solvers.grid import DirectionalLight
-        p = mi.Point3f(dr.detach(p))
-        inside = mi.Bool(active) & self.bbox.contains(p)
-        x = self.to_local @ p
-        if self.stochastic:
-            u, w = ctx.sampler.next_2d(inside), ctx.sampler.next_1d(inside)
-            x += mi.Vector3f((u.x - 0.5) * self.texel[0], (u.y - 0.5) * self.texel[1], (w - 0.5) * self.texel[2])
-        v = self.texture.eval(x, inside)
-        nc, nsh = self.channels, (self.order + 1) ** 2
-        y = dr.sh_eval(dr.normalize(mi.Vector3f(dr.detach(wi))), self.order)
-        phases = []
-        for light in self.peaks:       # toward the light: -its propagation direction, or its position
-            if isinstance(light, DirectionalLight):
-                wo = mi.Vector3f(*[-float(c) for c in np.asarray(light.direction) / np.linalg.norm(light.direction)])
+        return self.along(ctx, p, wi, medium, active)(ctx, p, wi, sigma_t, albedo, emission, medium, active)
+
+    def lookup(self, ctx, p, inside, active):
+        """The stored moments at p: one texel drawn with its trilinear weight, or the trilinear value."""
+        if not self.stochastic:
+            return self.texture.eval(self.to_local @ p, inside)
+        u, v = ctx.next_2d(active)
+        index, stride, w = mi.UInt32(0), 1, None
+        for axis, r in enumerate((u, v, None)):
+            x = dr.fma(p[axis], self.scale[axis], self.offset[axis])
+            i0 = dr.floor(x)
+            f = x - i0
+            if r is None:
+                r = w
             else:
-                wo = dr.normalize(mi.Point3f(*[float(c) for c in light.position]) - p)
-            phases.append(_terms.phase_value(ctx, medium, p, dr.detach(wi), wo, inside))
-        base = nc * nsh
+                w = dr.select(r < f, r / f, (r - f) / (1 - f))    # u rescaled: the z draw
+            i = dr.clip(mi.Int32(i0) + dr.select(r < f, 1, 0), 0, self.res[axis] - 1)
+            index += mi.UInt32(i) * stride
+            stride *= self.res[axis]
+        out = []
+        for values, n in self.packets:
+            packet = dr.gather(mi.ArrayXf, values, index, inside, shape=(n, dr.width(index)))
+            out += [packet[k] for k in range(n)]
+        return out
+
+
+def packets(radiance):
+    """The [z, y, x, C] tensor as per-texel packets for one-texel lookups: C padded (to a power of
+    two up to 16, else to a multiple of 16) and split into power-of-two parts, each its own flat
+    array [texels·n], which Dr.Jit fetches with packet loads (``dr.gather`` of n contiguous
+    values). Returns [(values, n)]; differentiable in ``radiance``."""
+    texels, c = int(np.prod(radiance.shape[:3])), int(radiance.shape[3])
+    width = 1 << (c - 1).bit_length() if c <= 16 else -(-c // 16) * 16
+    out, start = [], 0
+    for bit in reversed(range(width.bit_length())):
+        n = 1 << bit
+        if width & n:
+            k = np.arange(texels * n)
+            channel = start + k % n
+            index = mi.UInt32(np.minimum(k // n * c + channel, texels * c - 1).astype(np.uint32))
+            values = dr.gather(mi.Float, radiance.array, index, mi.Bool(channel < c))
+            dr.eval(values)
+            out.append((values, n))
+            start += n
+    return out
+
+
+class _Along:
+    """GridScatter along one segment: Y_k(ω) and the directional lights' p(ω, ω_j) given."""
+
+    def __init__(self, grid, y, w, fixed):
+        self.grid, self.y, self.w, self.fixed = grid, y, w, fixed
+
+    def __call__(self, ctx, p, wi, sigma_t, albedo, emission, medium, active):
+        g = self.grid
+        p = mi.Point3f(dr.detach(p))
+        inside = mi.Bool(active) & g.bbox.contains(p)
+        v = g.lookup(ctx, p, inside, active)
+        phases = dict(self.fixed)
+        for j, wo in g.directional:
+            if j not in phases:
+                phases[j] = _terms.phase_value(ctx, medium, p, self.w, mi.Vector3f(wo), inside)
+        for j, position in g.points:     # toward the light
+            phases[j] = _terms.phase_value(ctx, medium, p, self.w, dr.normalize(mi.Point3f(position) - p), inside)
+        nc, nsh = g.channels, g.nsh
         channels = [min(i, nc - 1) for i in range(dr.size_v(mi.Spectrum))]
-        s = mi.Spectrum(*[sum(v[c * nsh + k] * y[k] for k in range(nsh)) for c in channels])
-        for j, pv in enumerate(phases):
-            s += pv * mi.Spectrum(*[v[base + j * nc + c] for c in channels])
+        dots = []
+        for c in range(nc):
+            dot = v[c * nsh] * self.y[0]
+            for k in range(1, nsh):
+                dot = dr.fma(v[c * nsh + k], self.y[k], dot)
+            dots.append(dot)
+        s = mi.Spectrum(*[dots[c] for c in channels])
+        for j, pv in phases.items():   # (a Spectrum, as Mitsuba's phase functions return)
+            s += pv * mi.Spectrum(*[v[nc * nsh + j * nc + c] for c in channels])
         return dr.select(inside, albedo * sigma_t * dr.maximum(s, 0), 0)

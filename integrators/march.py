@@ -58,7 +58,12 @@ Gradients flow to the medium's parameters, not to emitters or geometry.
 
 Sources are callables ``g = source(ctx, p, wi, sigma_t, albedo, emission,
 medium, active)`` (Spectrum; wi = -ray direction; ``medium`` is the medium
-object, or a ``MediumPtr`` when the scene has several). A source that runs
+object, or a ``MediumPtr`` when the scene has several). A source with an
+``along(ctx, p, wi, medium, active)`` method is asked once per segment,
+before the step loop, for the term along that segment: what depends only on
+the direction (a spherical-harmonic basis Y(wi)) is then evaluated once per
+ray instead of once per step. Terms that need a 2D sample per step share one
+(``Context.next_2d``). A source that runs
 its own marches (shadow feelers) propagates through them itself: in
 backward mode ``ctx.delta_g`` holds d(loss)/dg; in forward mode it stores
 the tangent of g through them in ``ctx.tangent_g``.
@@ -123,12 +128,22 @@ def step_rule(quadrature, h, tau0, tau1, attenuate=True):
 class Context:
     """What a source term may use: the scene, the sampler, the AD mode, the
     lanes' medium index (``idx``, 1-based, for nested marches), ``first``
-    (lanes before the ray's one bounce: in-scattered light counts there) and,
-    in derivative modes, the adjoint (``delta_g``) / tangent (``tangent_g``)."""
+    (lanes before the ray's one bounce: in-scattered light counts there), the
+    step's shared 2D sample (``next_2d``) and, in derivative modes, the adjoint
+    (``delta_g``) / tangent (``tangent_g``)."""
 
     def __init__(self, scene, sampler, mode, idx, delta_g=None, first=True):
         self.scene, self.sampler, self.mode, self.idx = scene, sampler, mode, idx
         self.delta_g, self.tangent_g, self.first = delta_g, None, mi.Bool(first)
+        self.sample_2d = None
+
+    def next_2d(self, active):
+        """The step's 2D sample, drawn by the first term that asks and shared with the others
+        (single scattering's emitter sample, the grid gather's texel): each term is unbiased
+        alone, so their sum is, correlated or not."""
+        if self.sample_2d is None:
+            self.sample_2d = self.sampler.next_2d(active)
+        return self.sample_2d
 
 
 class Marcher:
@@ -201,10 +216,18 @@ class Marcher:
         t1 = dr.minimum(t1, 2 * self.scene_extent + dr.norm(o - self.scene.bbox().center()))
         return valid, t0, t1
 
-    def g(self, ctx, idx, p, wi, sigma_t, albedo, emission, active):
-        if self.source is None:
+    def along(self, ctx, idx, p, wi, active):
+        """The source for one segment from p along -wi: a source with an ``along(ctx, p, wi,
+        medium, active)`` method evaluates there, once, what depends only on the ray direction
+        (e.g. the grid gather's spherical-harmonic basis) and returns the per-step term."""
+        if self.source is None or not hasattr(self.source, "along"):
+            return self.source
+        return self.source.along(ctx, p, wi, self.medium_arg(idx), active)
+
+    def g(self, source, ctx, idx, p, wi, sigma_t, albedo, emission, active):
+        if source is None:
             return dr.zeros(mi.Spectrum, dr.width(p))
-        return self.source(ctx, p, wi, sigma_t, albedo, emission, self.medium_arg(idx), active)
+        return source(ctx, p, wi, sigma_t, albedo, emission, self.medium_arg(idx), active)
 
     # ---------------------------------------------------------------- march
     def march(self, mode, sampler, o, d, maxt, idx, active, delta_L=None, state_in=None):
@@ -298,13 +321,14 @@ class Marcher:
         u = (1 - sampler.next_1d(active)) if self.jitter else mi.Float(1)
         wi = -d
         ctx = Context(self.scene, sampler, dr.ADMode.Primal, idx, first=first)
+        p0 = mi.Point3f(o + t0 * d)
+        source = self.along(Context(self.scene, sampler, mode, idx, first=first), idx, p0, wi, active)
         tau0 = dr.zeros(mi.Spectrum, dr.width(o))
         g0 = dr.zeros(mi.Spectrum, dr.width(o))
         if linear:   # value at the segment start, cached as the first step's start
-            p0 = mi.Point3f(o + t0 * d)
             st, al, em = self.properties(idx, p0, active)
             tau0 = st if self.attenuate else tau0
-            g0 = self.g(ctx, idx, p0, wi, st, al, em, active)
+            g0 = self.g(source, ctx, idx, p0, wi, st, al, em, active)
         t = mi.Float(t0)
         hcur = dr.opaque(mi.Float, 0, dr.width(o)) + u * h   # not a literal: the body changes it
 
@@ -315,12 +339,13 @@ class Marcher:
             if primal:
                 st, al, em = self.properties(idx, p1, active)
                 tau1 = st if self.attenuate else dr.zeros(mi.Spectrum, dr.width(st))
-                g1 = self.g(Context(self.scene, sampler, mode, idx, first=first), idx, p1, wi, st, al, em, active)
+                g1 = self.g(source, Context(self.scene, sampler, mode, idx, first=first), idx, p1, wi, st, al, em,
+                            active)
                 T, _, A, B = step_rule(self.quadrature, hs, tau0, tau1, self.attenuate)
                 c = hs * (A * g0 + B * g1)
                 L = L + dr.select(active, Tr * c, 0)
             else:
-                T, c, tau1, g1, dL = self.replay_step(mode, sampler, o, d, idx, t, b, hs, tau0, g0,
+                T, c, tau1, g1, dL = self.replay_step(mode, sampler, source, o, d, idx, t, b, hs, tau0, g0,
                                                       Tr, L, dL, dL_in, active, first)
                 L = L - dr.select(active, Tr * c, 0)
             Tr = dr.select(active, Tr * T, Tr)
@@ -349,10 +374,10 @@ class Marcher:
         """Where a step [a, b] reads the medium: the midpoint for ``exact``, else the end."""
         return 0.5 * (a + b) if self.quadrature == "exact" else b
 
-    def replay_step(self, mode, sampler, o, d, idx, a, b, hs, tau0_det, g0_det, Tr, L_rest, dL,
+    def replay_step(self, mode, sampler, source, o, d, idx, a, b, hs, tau0_det, g0_det, Tr, L_rest, dL,
                     dL_in, active, first=True):
-        """One step of the replay: send its contribution to dI/dθ, return the
-        detached (T, c, tau1, g1) to continue the march exactly as the primal did."""
+        """One step of the replay (``source``: the segment's, ``along``): send its contribution
+        to dI/dθ, return the detached (T, c, tau1, g1) to continue the march exactly as the primal did."""
         linear = self.quadrature == "linear"
         wi = -d
         backward = mode == dr.ADMode.Backward
@@ -371,11 +396,11 @@ class Marcher:
             Ad, Bd = dr.detach(A), dr.detach(B)
             adj = dr.select(active, dL_in * Tr * hs, 0)
             ctx1 = Context(self.scene, sampler, mode, idx, delta_g=adj * Bd, first=first)
-            g1 = self.g(ctx1, idx, p1, wi, st1, al1, em1, active)
+            g1 = self.g(source, ctx1, idx, p1, wi, st1, al1, em1, active)
             g0, ctx0 = g0_det, None
             if linear:
                 ctx0 = Context(self.scene, sampler.clone(), mode, idx, delta_g=adj * Ad, first=first)
-                g0 = self.g(ctx0, idx, p0, wi, *start, active)
+                g0 = self.g(source, ctx0, idx, p0, wi, *start, active)
             c = hs * (A * g0 + B * g1)
             L_after = dr.detach(L_rest - Tr * dr.detach(c))
             surrogate = dr.select(active, Tr * c + L_after * log_T, 0)

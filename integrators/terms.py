@@ -6,7 +6,8 @@ medium, active)`` returning a Spectrum (per RGB channel, or mono):
   ``emission``           E = C·tau (the particle model, §3/§4.2).
   ``SingleScatter``      E + S with S = a·tau·p(ω, ω')·L·T_light (eq12-eq14):
                          the light is one sample of ``scene.sample_emitter_direction``
-                         per step (the scene's emitters: directional, point,
+                         per step (from the step's shared 2D sample,
+                         ``Context.next_2d``; the scene's emitters: directional, point,
                          spot, area, constant, envmap, chosen with Mitsuba's
                          emitter-selection pdf, so L is radiance/pdf). For a
                          single delta light this is deterministic; for
@@ -18,7 +19,8 @@ medium, active)`` returning a Spectrum (per RGB channel, or mono):
                          or looked up in a ``light_cache.LightCache``. S is
                          gathered only before the ray's one bounce
                          (``ctx.first``; volpath max_depth=2).
-  ``add(*terms)``        the sum of terms (e.g. a grid solver's S(X, ω) + E).
+  ``add(*terms)``        the sum of terms (e.g. a grid solver's S(X, ω) + E), a ``Sum``:
+                         along a ray segment, the sum of its terms along it.
 
 Phase p is the medium's own phase function (``medium.phase_function()``,
 Mitsuba's convention: mei.wi = -ray direction, wo = direction to the light).
@@ -34,16 +36,28 @@ def emission(ctx, p, wi, sigma_t, albedo, emission, medium, active):
 
 def add(*terms):
     """g = Σ terms (derivative hooks of the parts are combined)."""
-    def total(ctx, p, wi, sigma_t, albedo, emission_, medium, active):
+    return Sum(terms)
+
+
+class Sum:
+    """The sum of source terms; along a segment (``march.Marcher.along``) the sum of the terms
+    along it."""
+
+    def __init__(self, terms):
+        self.terms = list(terms)
+
+    def along(self, ctx, p, wi, medium, active):
+        return Sum([t.along(ctx, p, wi, medium, active) if hasattr(t, "along") else t for t in self.terms])
+
+    def __call__(self, ctx, p, wi, sigma_t, albedo, emission_, medium, active):
         g, tangent = 0, None
-        for term in terms:
+        for term in self.terms:
             g = g + term(ctx, p, wi, sigma_t, albedo, emission_, medium, active)
             if ctx.tangent_g is not None:
                 tangent = ctx.tangent_g if tangent is None else tangent + ctx.tangent_g
                 ctx.tangent_g = None
         ctx.tangent_g = tangent
         return g
-    return total
 
 
 def phase_value(ctx, medium, p, wi, wo, active):
@@ -74,7 +88,7 @@ class SingleScatter:
         it = dr.zeros(mi.Interaction3f, dr.width(p))
         it.p = p_det
         with dr.suspend_grad():
-            ds, L = scene.sample_emitter_direction(it, ctx.sampler.next_2d(active), False, active)
+            ds, L = scene.sample_emitter_direction(it, ctx.next_2d(active), False, active)
         active = active & (ds.pdf > 0) & ctx.first   # no medium light after the ray's one bounce
         light = dr.select(active, albedo * sigma_t * phase_value(ctx, medium, p_det, wi, ds.d, active) * L, 0)
         g = emission_ * sigma_t
