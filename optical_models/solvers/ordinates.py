@@ -31,8 +31,15 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
   psi_cell = θ psi_out + (1-θ) psi_in + beta·q_1/tau (``exponential_closure``).  Measured (DISORT 1
   thick slab, tau0 32, mu0 0.1, S8, R(mu=1); benchmarks/grid_slab.py): +26.9% / +10.8% at nz 32 / 64
   with the source uniform in the cell (the top cell's source sits in its top 0.1 optical depth, so its
-  light was kept in the slab instead of escaping) -> +1.8% / -2.6%; MCML S8 R -1.4% -> -1.3% (nz 8).  Cells are visited in wavefronts ix+iy+iz = const (in each
-  direction's upwind order) by ``jax.lax.scan``, all directions vectorised.  Vacuum boundaries:
+  light was kept in the slab instead of escaping) -> +1.8% / -2.6%; MCML S8 R -1.4% -> -1.3% (nz 8).
+* Sweep layout (``_wavefronts``): cells are visited in wavefronts f_x + f_y + f_z = s (f_a: the cell's
+  coordinate counted in each direction's upwind order) by ``jax.lax.scan``, all directions at once.  The
+  cells of wavefront s lie in a dense [K, nu, nv] plane indexed by their coordinates along the two
+  shorter axes (f_w = s - f_u - f_v), so a cell's upwind neighbours along u, v and w sit in the previous
+  plane one slot back along u, along v, or in the same slot: the step is elementwise arithmetic and two
+  shifts, with no gather or scatter (about 3x as many slots as cells: nu·nv·(nx + ny + nz - 2)).  The
+  sources enter the layout by one gather per sweep and psi leaves it by one; tau, 1/θ_a and the
+  first-collision term are laid out once per solve (``sweep_coefficients``).  Vacuum boundaries:
   no collided radiance enters the grid.
 * The fixed point psi = T(psi), T(psi) = Sweep(C·tau + q1 + a·tau·P psi), solved by
   ``method``:
@@ -43,7 +50,8 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
     each matvec one linearised sweep.  T is affine except for the negative-flux fix-up, so one
     Newton step usually suffices; stop when max|T(psi) - psi| <= tol·max|T(psi)|, then one more
     source iteration.
-  - 'auto' (default): rho from 4 power iterations of K on a flat field (info['spectral_radius']);
+  - 'auto' (default): the first 4 source iterations measure rho from the ratios of their changes
+    (a power iteration on K, Aitken-extrapolated: ``_probe``; info['spectral_radius']) and are kept;
     source iteration if rho < ``rho_switch`` (0.9), else GMRES (as solve_zonal does).
   ``iterations`` counts sweeps (source iteration) or sweeps + GMRES matvecs (gmres).  Gradients:
   both finish with ``optimistix.fixed_point`` on T (implicit adjoint: the same GMRES, to relative
@@ -72,7 +80,7 @@ from . import grid, krylov
 from .quadrature import level_symmetric
 
 METHODS = ("auto", "source_iteration", "gmres")
-PROBE = 4                  # power iterations that estimate the spectral radius for method='auto'
+PROBE = 4                  # source iterations that estimate the spectral radius for method='auto'
 
 
 def phase_matrix(phase, dirs, weights, iters=500):
@@ -94,36 +102,37 @@ def _normalised_lobe(phase, dirs, weights, d):
 
 @functools.lru_cache(maxsize=8)
 def _wavefronts(shape, signs):
-    """Per direction-octant sign triple: cell, upwind-neighbour and boundary-face index tables.
+    """The sweep layout: cell (f_u, f_v, f_w) of wavefront s = f_u + f_v + f_w in slot [s, f_u, f_v].
 
-    Returns idx [W, M] (padding N+1), up [3, W, M] (outside/padding -> N, a zero slot) and
-    out [3, N] (1 where the downwind face along that axis is on the grid boundary).
-    """
+    f_a is the cell's coordinate along axis a counted in each direction's upwind order (signs: one sign
+    triple per direction), w the longest axis (fewest empty slots), u, v the others.  Returns
+    gather [W, K, nu·nv] (into [K·(N+1)]: direction k's cells, N its zero slot), back [K, N] (into
+    [W·K·nu·nv]: where each cell's value lands), mask [W, 4, nu, nv] (1 on the slots that hold a cell;
+    and on those whose downwind face along u, v, w is on the grid's boundary), the axes (u, v, w) and
+    their sizes (nu, nv, nw)."""
     nz, ny, nx = shape
-    n = nx * ny * nz
+    n, size = nx * ny * nz, (nx, ny, nz)
+    w = int(np.argmax(size))
+    u, v = (a for a in range(3) if a != w)
+    nu, nv, nw = size[u], size[v], size[w]
     iz, iy, ix = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
     pos = [ix.ravel(), iy.ravel(), iz.ravel()]
-    size = (nx, ny, nz)
-    f = [p if s > 0 else size[a] - 1 - p for a, (p, s) in enumerate(zip(pos, signs))]
-    wave = f[0] + f[1] + f[2]
-    nw = nx + ny + nz - 2
-    m = max(np.bincount(wave, minlength=nw))
-    idx = np.full((nw, m), n + 1, np.int32)
-    for s in range(nw):
-        cells = np.nonzero(wave == s)[0]
-        idx[s, :len(cells)] = cells
-    up = np.full((3, nw, m), n, np.int32)
-    stride = (1, nx, nx * ny)
-    out = np.zeros((3, n), np.float32)
-    for a in range(3):
-        nb = pos[a] - signs[a]
-        ok = (nb >= 0) & (nb < size[a])
-        upa = np.where(ok, np.arange(n) - signs[a] * stride[a], n)
-        valid = idx < n
-        up[a] = np.where(valid, upa[np.minimum(idx, n - 1)], n)
-        dn = pos[a] + signs[a]
-        out[a] = ((dn < 0) | (dn >= size[a])).astype(np.float32)
-    return idx, up, out
+    nslot, K = (nx + ny + nz - 2) * nu * nv, len(signs)
+    gather = np.empty((K, nslot), np.int32)
+    back = np.empty((K, n), np.int32)
+    for k, sg in enumerate(signs):
+        f = [p if s > 0 else size[a] - 1 - p for a, (p, s) in enumerate(zip(pos, sg))]
+        wave = f[0] + f[1] + f[2]
+        slot = (wave * nu + f[u]) * nv + f[v]
+        gather[k] = k * (n + 1) + n
+        gather[k, slot] = k * (n + 1) + np.arange(n)
+        back[k] = (wave * K + k) * nu * nv + f[u] * nv + f[v]
+    gather = np.ascontiguousarray(gather.reshape(K, -1, nu * nv).transpose(1, 0, 2))
+    s, i, j = np.meshgrid(np.arange(nx + ny + nz - 2), np.arange(nu), np.arange(nv), indexing="ij")
+    fw = s - i - j
+    valid = (fw >= 0) & (fw < nw)
+    mask = np.stack([valid, valid & (i == nu - 1), valid & (j == nv - 1), valid & (fw == nw - 1)], 1)
+    return gather, back, mask.astype(np.float32), (u, v, w), (nu, nv, nw)
 
 
 def _theta(x):
@@ -154,41 +163,71 @@ def exponential_closure(x, lam):
     return 1.0 - R - _theta(x) * x * R
 
 
-def _sweep_one(q, sig, idx, up, c, qf, slope, sign):
-    """One direction: q [N, C] source, sig [N, C], c [3] = |Ω_a|/Δ_a, sign [3] of Ω; qf [N, C] the part
-    of q that varies as e^(-slope_a·i_a) across the cells (slope [3, N, C], i_a the cell coordinate
-    along axis a: the lights' first-collision source), closed by ``exponential_closure``;
-    returns psi, outflows [3, N, C]."""
-    n, nc = q.shape
-    pad = jnp.zeros((2, nc), q.dtype)
-    q = jnp.concatenate([q, pad])
-    sig = jnp.concatenate([sig, pad])
-    x = sig[None] / c[:, None, None]                                # [3, N+2, C]
-    th = _theta(x)
-    rf = jnp.concatenate([jnp.where(sig[:n] > 0, qf / jnp.where(sig[:n] > 0, sig[:n], 1.0), 0.0), pad])
-    lam = jnp.clip(-sign[:, None, None] * jnp.concatenate([slope, jnp.zeros((3, 2, nc), q.dtype)], 1), -30.0, 30.0)
-    beta = exponential_closure(x, lam) * rf[None]                   # [3, N+2, C]: beta·qf/tau
-
-    def step(carry, s):
-        psi, out = carry
-        cells = idx[s]
-        inflow = jnp.stack([out[a, up[a, s]] for a in range(3)])      # [3, M, C]
-        t = th[:, cells]
-        ca = c[:, None, None] / t
-        b = beta[:, cells]
-        val = (q[cells] + jnp.sum(ca * (inflow + b), 0)) / (sig[cells] + jnp.sum(ca, 0))
-        o = jnp.maximum((val[None] - (1 - t) * inflow - b) / t, 0.0)
-        return (psi.at[cells].set(val), out.at[:, cells].set(o)), None
-
-    init = (jnp.zeros((n + 2, nc), q.dtype), jnp.zeros((3, n + 2, nc), q.dtype))
-    (psi, out), _ = jax.lax.scan(step, init, jnp.arange(idx.shape[0]))
-    return psi[:n], out[:, :n]
+def _to_layout(a, gather, dims, pad):
+    """a [F, K, N, C] (fields per direction and cell) -> [W, F, K, nu, nv, C] in the sweep layout
+    (``_wavefronts``), empty slots = pad [F, 1]."""
+    F, K, n, nc = a.shape
+    a = jnp.concatenate([a, jnp.broadcast_to(jnp.asarray(pad, a.dtype)[:, None, None, None], (F, K, 1, nc))], 2)
+    out = jnp.moveaxis(a.reshape(F, K * (n + 1), nc)[:, gather], 0, 1)
+    return out.reshape((gather.shape[0], F, K) + dims[:2] + (nc,))
 
 
-@functools.partial(jax.jit, static_argnums=(0,))
-def _sweep(shape, q, sig, idx, up, c, qf, slope, sign):
-    """All directions: q, qf [K, N, C] -> psi [K, N, C], outflows [K, 3, N, C] (``_sweep_one``)."""
-    return jax.vmap(_sweep_one, in_axes=(0, None, 0, 0, 0, 0, None, 0))(q, sig, idx, up, c, qf, slope, sign)
+def sweep_coefficients(sig, qf, slope, c, sign, gather, axes, dims):
+    """What a sweep needs besides its source, per direction and cell, in the sweep layout (``_wavefronts``):
+    cf [W, 4, K, nu, nv, C] = (tau, 1/θ_u, 1/θ_v, 1/θ_w) and b [W, 3, K, nu, nv, C] = beta_a·qf/tau
+    (``exponential_closure``: the lights' first-collision source qf [K, N, C], falling as e^(-slope_a)
+    per cell, slope [3, N, C]); c [K, 3] = |Ω_a|/Δ_a and sign [K, 3] of Ω (numpy), axis order (u, v, w).
+    θ and beta depend on a direction only through (c_a, sign_a), a few distinct pairs per axis: each is
+    evaluated once."""
+    keys = []
+    for a in axes:
+        pairs, which = np.unique(np.stack([c[:, a], sign[:, a]], 1), axis=0, return_inverse=True)
+        keys.append((a, tuple(map(tuple, pairs.tolist())), tuple(which.ravel().tolist())))
+    return _coefficients(tuple(keys), dims, sig, qf, slope, gather)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _coefficients(keys, dims, sig, qf, slope, gather):
+    pos = sig > 0
+    rf = jnp.where(pos, qf / jnp.where(pos, sig, 1.0), 0.0)           # [K, N, C]
+    r, b = [], []
+    for a, pairs, which in keys:
+        pairs, which = np.asarray(pairs, np.float32), np.asarray(which)
+        x = sig[None] / pairs[:, 0, None, None]                        # [U, N, C]
+        lam = jnp.clip(-pairs[:, 1, None, None] * slope[a][None], -30.0, 30.0)
+        r.append((1.0 / _theta(x))[which])
+        b.append(exponential_closure(x, lam)[which] * rf)
+    cf = jnp.stack([jnp.broadcast_to(sig, qf.shape)] + r)             # [4, K, N, C]
+    empty = np.asarray([0.0, 2.0, 2.0, 2.0])                          # empty slots: tau 0, θ 1/2 (never read)
+    return _to_layout(cf, gather, dims, empty), _to_layout(jnp.stack(b), gather, dims, np.zeros(3))
+
+
+@functools.partial(jax.jit, static_argnums=(0,), static_argnames=("faces",))
+def _sweep(dims, q, b, cf, mask, gather, back, c, faces=False):
+    """All directions, one wavefront per step: q [K, N, C] source, (b, cf) from ``sweep_coefficients``,
+    mask [W, 4, nu, nv] (``_wavefronts``), c [K, 3] = |Ω_a|/Δ_a in axis order (u, v, w).  Returns
+    psi [K, N, C] and, with ``faces``, the outflow through the grid's downwind faces per axis (u, v, w)
+    and direction, [3, K, C]."""
+    K, n, nc = q.shape
+    qs = _to_layout(q[None], gather, dims, np.zeros(1))[:, 0]                 # [W, K, nu, nv, C]
+    cc = [c[:, a, None, None, None] for a in range(3)]
+
+    def step(carry, xs):
+        inflow, esc = carry[:3], carry[3]                   # the upwind faces' radiance, shifted into place
+        qw, cw, bw, mw = xs
+        ca = [cc[a] * cw[1 + a] for a in range(3)]
+        val = (qw + sum(ca[a] * (inflow[a] + bw[a]) for a in range(3))) / (cw[0] + sum(ca))
+        m = mw[:, None, :, :, None]
+        out = [m[0] * jnp.maximum(cw[1 + a] * (val - bw[a]) - (cw[1 + a] - 1.0) * inflow[a], 0.0) for a in range(3)]
+        if faces:
+            esc = esc + jnp.stack([jnp.sum(m[1 + a] * out[a], (1, 2)) for a in range(3)])
+        return (jnp.pad(out[0][:, :-1], ((0, 0), (1, 0), (0, 0), (0, 0))),
+                jnp.pad(out[1][:, :, :-1], ((0, 0), (0, 0), (1, 0), (0, 0))), out[2], esc), val
+
+    zero = jnp.zeros((K,) + dims[:2] + (nc,), q.dtype)
+    (_, _, _, esc), ys = jax.lax.scan(step, (zero, zero, zero, jnp.zeros((3, K, nc), q.dtype)), (qs, cf, b, mask))
+    psi = ys.reshape(-1, nc)[back]
+    return (psi, esc) if faces else psi
 
 
 def _transmittances(medium, dirs):
@@ -198,17 +237,24 @@ def _transmittances(medium, dirs):
     return jax.vmap(one)(jnp.asarray(dirs, jnp.float32))
 
 
-def _spectral_radius(transport, args, like, steps=PROBE):
-    """||K x|| / ||x|| after ``steps`` power iterations from a flat x, K x = Sweep(a·tau·P x) (no source):
-    the asymptotic error reduction per source iteration (measured within 2% of it after 4 steps)."""
-    args = (jnp.zeros_like(args[0]),) + tuple(args[1:7]) + (jnp.zeros_like(args[7]),) + tuple(args[8:])
-    x = jnp.ones_like(like) / np.sqrt(like.size)
-    lam = 0.0
+def _probe(transport, args, psi, steps):
+    """``steps`` source iterations from psi and the spectral radius rho of K psi = Sweep(a·tau·P psi)
+    from their changes Δ_k = psi_k+1 - psi_k = K Δ_k-1: the ratios r_k = ||Δ_k|| / ||Δ_k-1|| of this
+    power iteration rise slowly towards rho from the first-collision start (6^3 cube, albedo 0.99, S2:
+    0.77, 0.80, 0.82, ... 0.88 after 10; a flat start gave 0.90 after 4), so the last three are
+    Aitken-extrapolated (0.885; albedo 0.5: 0.448 for 0.454) where they rise and flatten, else the last
+    ratio.  Returns (psi, rho; nan for fewer than 2 steps)."""
+    changes = []
     for _ in range(steps):
-        y = transport(x, args)
-        lam = jnp.linalg.norm(y)
-        x = y / jnp.maximum(lam, 1e-30)
-    return lam
+        nxt = transport(psi, args)
+        changes.append(jnp.linalg.norm(nxt - psi))
+        psi = nxt
+    r = [c / jnp.maximum(p, 1e-30) for p, c in zip(changes, changes[1:])]
+    if len(r) < 3:
+        return psi, r[-1] if r else jnp.nan
+    d1, d2 = r[-2] - r[-3], r[-1] - r[-2]
+    aitken = r[-1] - d2 * d2 / jnp.minimum(d2 - d1, -1e-30)
+    return psi, jnp.where((d2 > 0) & (d2 < d1), jnp.minimum(aitken, 1.0), r[-1])
 
 
 # Measured (this machine, 2 shared cores, float32, S4, tol 1e-4, sun (0.3, 0.2, -1), homogeneous cube tau 2 per
@@ -220,23 +266,22 @@ def _spectral_radius(transport, args, like, steps=PROBE):
 #   0.999    154  0.97 s 2e-4    33  0.83 s 7e-6    441  30.7 s 4e-4       64  5.1 s 1e-5     0.97
 # (source iteration's change criterion stops early when rho -> 1: its error is ~ change/(1 - rho)).
 @functools.lru_cache(maxsize=8)
-def _transport(shape):
-    """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, a·tau, P, tau, idx, up, c, qf, slope, sign): one
-    source iteration (qf: the part of q0 with the exponential closure, ``_sweep_one``)."""
+def _transport(dims):
+    """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, b, a·tau, P, cf, mask, gather, back, c): one
+    source iteration (b, cf: ``sweep_coefficients``; mask, gather, back: ``_wavefronts``)."""
     def T(psi, args):
-        q0, scat, P, sig, idx, up, c, qf, slope, sign = args
-        return _sweep(shape, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), sig, idx, up, c, qf, slope,
-                      sign)[0]
+        q0, b, scat, P, cf = args[:5]
+        return _sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:])
     return T
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
-def _newton_krylov(shape, args, restart, max_sweeps, psi, tol):
+def _newton_krylov(dims, args, restart, max_sweeps, psi, tol):
     """Solve psi = T(psi) by Newton steps psi += (I - T')^-1 (T(psi) - psi) with GMRES (each matvec one
     linearised sweep).  T is affine but for the negative-flux fix-up, so one step usually suffices;
     stop when max|T(psi) - psi| <= tol·max|T(psi)|.  Returns (psi, sweeps incl. matvecs, ok)."""
     def T(p):
-        return _transport(shape)(p, args)
+        return _transport(dims)(p, args)
 
     def step(st):
         p, sweeps, _ = st
@@ -309,48 +354,45 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     q0 = scat[None] * q1 + emission.reshape(n, nc)[None]
     P = jnp.asarray(phase_matrix(phase, dirs, wts) * wts[None, :], jnp.float32)    # [K, K] incl. w_l
 
-    signs = [tuple(int(v) for v in np.sign(dk)) for dk in dirs]
-    tabs = [_wavefronts(shape, s) for s in signs]
-    idx = jnp.asarray(np.stack([t[0] for t in tabs]))
-    up = jnp.asarray(np.stack([t[1] for t in tabs]))
-    outmask = np.stack([t[2] for t in tabs])                                        # [K, 3, N]
+    signs = tuple(tuple(int(v) for v in np.sign(dk)) for dk in dirs)
+    gather, back, mask, axes, dims = _wavefronts(shape, signs)
+    gather, back, mask = jnp.asarray(gather), jnp.asarray(back), jnp.asarray(mask)
     sp = np.asarray(medium.spacing)
-    c = jnp.asarray(np.abs(dirs) / sp[None, :], jnp.float32)
-    sign = jnp.asarray(np.sign(dirs), jnp.float32)
+    c = np.abs(dirs) / sp[None, :]
+    cf, b = sweep_coefficients(sig, qf, slope, c, np.sign(dirs), gather, axes, dims)
+    cu = jnp.asarray(c[:, list(axes)], jnp.float32)                                  # [K, 3] in (u, v, w)
 
-    transport = _transport(shape)
-    args = (q0, scat, P, sig, idx, up, c, qf, slope, sign)
+    transport = _transport(dims)
+    args = (q0, b, scat, P, cf, mask, gather, back, cu)
     # forward solve on constants; the implicit adjoint of the last fixed-point step carries gradients
     cst = tuple(jax.lax.stop_gradient(v) for v in args)
-    psi = _sweep(shape, *cst[:1], sig, idx, up, c, *cst[7:])[0]
+    psi = _sweep(dims, cst[0], cst[1], *cst[4:])
     scale = jnp.max(jnp.abs(psi)) + 1e-30
-    rho = None
-    if method == "auto":
-        rho = _spectral_radius(transport, cst, psi)
-        method = "source_iteration" if grid.concrete(rho) and float(rho) < rho_switch else "gmres"
+    rho, probe = None, 0
+    if method == "auto":       # the first source iterations measure rho (< 2 of them: source iteration)
+        probe = max(0, min(PROBE, max_iter - 1))
+        psi, rho = _probe(transport, cst, psi, probe)
+        method = "source_iteration" if probe < 2 or (grid.concrete(rho) and float(rho) < rho_switch) else "gmres"
     solver = optx.FixedPointIteration(rtol=tol, atol=tol * 1e-3 * scale)
     adj = optx.ImplicitAdjoint(linear_solver=krylov.Krylov(tol, restart, max_iter))
-    left = max_iter
+    left = max_iter - probe
     if method == "source_iteration":
-        if left > 0:
-            out = optx.fixed_point(transport, solver, psi, args, max_steps=left, throw=False, adjoint=adj)
-            psi, steps, ok = out.value, out.stats["num_steps"], out.result == optx.RESULTS.successful
-        else:
-            steps, ok = 0, False
+        out = optx.fixed_point(transport, solver, psi, args, max_steps=left, throw=False, adjoint=adj)
+        psi, steps, ok = out.value, probe + out.stats["num_steps"], out.result == optx.RESULTS.successful
     else:
-        psi, steps, _ = _newton_krylov(shape, cst, restart, max(left - 1, 0), psi, tol)
+        psi, steps, _ = _newton_krylov(dims, cst, restart, max(left - 1, 0), psi, tol)
         ok = None
-        if left > 0:           # one more source iteration: the verified result, and gradients
-            psi = optx.fixed_point(transport, solver, psi, args, max_steps=1, throw=False, adjoint=adj).value
-            steps = steps + 1
+        # one more source iteration: the verified result, and gradients
+        psi = optx.fixed_point(transport, solver, psi, args, max_steps=1, throw=False, adjoint=adj).value
+        steps = probe + steps + 1
     q = q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi)
-    nxt, faces = _sweep(shape, q, sig, idx, up, c, qf, slope, sign)
+    nxt, faces = _sweep(dims, q, b, cf, mask, gather, back, cu, faces=True)  # faces [3 (u, v, w), K, C]
     residual = jnp.max(jnp.abs(nxt - psi)) / jnp.maximum(jnp.max(jnp.abs(nxt)), 1e-30)
     if ok is None:
         ok = residual <= tol
     area = np.asarray([sp[1] * sp[2], sp[0] * sp[2], sp[0] * sp[1]])
-    flux = jnp.asarray(np.abs(dirs)[:, :, None] * area[None, :, None] * outmask, jnp.float32)   # [K, 3, N]
-    escape = jnp.einsum("k,kan,kanc->c", wj, flux, faces)
+    flux = jnp.asarray((np.abs(dirs) * area[None, :])[:, list(axes)], jnp.float32)              # [K, 3]
+    escape = jnp.einsum("k,ka,akc->c", wj, flux, faces)
     V = medium.voxel_volume
     fluence_c = jnp.einsum("k,knc->nc", wj, psi)
     total = fluence_c + direct.fluence.reshape(n, nc) + phi_sky
