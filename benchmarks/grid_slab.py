@@ -26,6 +26,10 @@ sign and size that change with nz (S8 R(mu=1) at nz 32 / 64 / 128: 3 voxels at w
 nz 64 -2.9% at width 200, -3.4% at 100: the leak through the one column's side faces; measured when
 the exponential first-collision closure came in). The --sensitivity rows repeat some of it.
 ``--sensitivity`` measures the result's dependence on width and lateral voxels.
+``polar`` (always, a few seconds): the thick case as a 1D slab solved on 510 layers (0.002 optical depths
+at the top, 1% thicker each; S piecewise constant, exact exponentials, a direct solve) with only a
+polar quadrature, the LQn sets' z-levels and level weights against double-Gauss with as many cosines
+per hemisphere: whether the S_N error is the quadrature's own (``polar_errors``).
 The medium is the project's ``dvr`` medium with constant coefficients (the grid solvers fail on
 Mitsuba's ``homogeneous`` medium at commits 922de90 and b90991a: grid resampling cannot shape its width-1
 lookups). The thick case marches with step_size 0.25 (world units, thickness 1000): the
@@ -181,6 +185,47 @@ def run_case(case, log):
     return out
 
 
+def polar_errors(log, growth=1.01, top=0.002):
+    """R(mu=1) of the thick case (1D, module docstring) per order: the LQn z-levels vs double-Gauss."""
+    from optical_models.physics import slab
+    from optical_models.solvers import quadrature
+    c = CASES["thick"]
+    tau0, albedo, mu0 = c["tau0"], c["albedo"], c["mu0"]
+    edges = [0.0]
+    while edges[-1] < tau0:
+        edges.append(min(tau0, edges[-1] + top * growth ** len(edges)))
+    t = np.asarray(edges)
+    dt = np.diff(t)
+    ref = slab.DISORT1[(tau0, albedo)][1.0]
+
+    def reflectance(mus, wts):            # cosines per hemisphere, weights summing to 1 over it
+        i, j = np.arange(len(dt))[:, None], np.arange(len(dt))[None, :]
+        lam = np.zeros((len(dt), len(dt)))   # Σ_k w_k <I_k> in layer i per unit source S in layer j
+        for mu, w in zip(mus, wts):
+            avg = mu * -np.expm1(-dt / mu) / dt                    # layer average of e^(-depth/mu)
+            leave = -np.expm1(-dt / mu)                            # what leaves layer j, per unit S
+            down = np.where(i > j, np.exp(-np.maximum(t[:-1, None] - t[None, 1:], 0) / mu), 0.0)
+            up = np.where(i < j, np.exp(-np.maximum(t[None, :-1] - t[1:, None], 0) / mu), 0.0)
+            lam += w * ((down + up) * leave[None] * avg[:, None] + 2 * np.diag(1 - avg))
+        s1 = albedo / (4 * np.pi) * mu0 * (np.exp(-t[:-1] / mu0) - np.exp(-t[1:] / mu0)) / dt   # F0 = 1
+        src = np.linalg.solve(np.eye(len(dt)) - albedo / 2 * lam, s1)
+        return np.pi / mu0 * np.sum(src * (np.exp(-t[:-1]) - np.exp(-t[1:])))
+
+    out = []
+    for order in quadrature.ORDERS:
+        dirs, w = quadrature.level_symmetric(order)
+        up = dirs[:, 2] > 0
+        mus = np.unique(dirs[up, 2].round(12))
+        lw = np.asarray([w[up][np.isclose(dirs[up, 2], m)].sum() for m in mus])
+        x, gw = np.polynomial.legendre.leggauss(order // 2)
+        row = {"order": order, "lqn_levels": reflectance(mus, lw / lw.sum()) / ref - 1,
+               "double_gauss": reflectance(0.5 * (x + 1), 0.5 * gw) / ref - 1}
+        out.append(row)
+        log("  polar  N=%-3d LQn z-levels R(mu=1) %+.2f%%   double-Gauss %d/hemisphere %+.2f%%"
+            % (order, 100 * row["lqn_levels"], order // 2, 100 * row["double_gauss"]))
+    return {"layers": len(dt), "published": ref, "rows": out}
+
+
 def run_sensitivity(log):
     out = []
     for case, label, variants in SENSITIVITY:
@@ -271,6 +316,7 @@ def main(argv=None):
     for name, case in previous.get("cases", {}).items():     # cases not rerun keep their own commit
         if name not in result["cases"]:
             result["cases"][name] = dict(case, measured_at=case.get("measured_at", previous.get("git_commit")))
+    result["polar"] = polar_errors(print)
     if a.sensitivity:
         result["sensitivity"] = run_sensitivity(print)
     result["total_s"] = time.perf_counter() - t0
