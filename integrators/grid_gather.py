@@ -20,10 +20,11 @@ class GridScatter:
     ``bbox`` of the moments v_k of the multiply scattered radiance and of the forward-peak fluence v_j
     of the ``peaks`` lights (``delta_m.source_moments``: [z, y, x, C·(order+1)² + C·J]),
     Y_k = dr.sh_eval(ω, order), p the medium's own phase function toward light j, times the
-    full-resolution a·tau; ω = wi, the direction the light propagates towards the sensor.
+    full-resolution a·tau; ω = wi, the direction the light propagates towards the sensor. The
+    phase functions the solvers take (isotropic, hg, blinn: ``grid_scene.phase_spec``) are the same
+    in every channel and do not vary in space: p is their first channel.
 
-    Per segment (``along``): Y_k(ω), and p(ω, ω_j) of the directional lights j (ω_j fixed; the
-    phase functions the solvers take, ``grid_scene.phase_spec``, do not vary in space). In the
+    Per segment (``along``): Y_k(ω), and p(ω, ω_j) of the directional lights j (ω_j fixed). In the
     derivative passes p(ω, ω_j) stays per sample, where derivatives reach the phase function's
     parameters. Point lights' p(ω, ω_j) varies along the ray: per sample.
 
@@ -66,7 +67,7 @@ class GridScatter:
         w = dr.normalize(mi.Vector3f(dr.detach(wi)))
         fixed = {}
         if ctx.mode == dr.ADMode.Primal:
-            fixed = {j: _terms.phase_value(ctx, medium, mi.Point3f(dr.detach(p)), w, mi.Vector3f(wo), active)
+            fixed = {j: _terms.phase_value(ctx, medium, mi.Point3f(dr.detach(p)), w, mi.Vector3f(wo), active)[0]
                      for j, wo in self.directional}
         return _Along(self, dr.sh_eval(w, self.order), w, fixed)
 
@@ -78,18 +79,12 @@ class GridScatter:
         if not self.stochastic:
             return self.texture.eval(self.to_local @ p, inside)
         u, v = ctx.next_2d(active)
-        index, stride, w = mi.UInt32(0), 1, None
-        for axis, r in enumerate((u, v, None)):
-            x = dr.fma(p[axis], self.scale[axis], self.offset[axis])
-            i0 = dr.floor(x)
-            f = x - i0
-            if r is None:
-                r = w
-            else:
-                w = dr.select(r < f, r / f, (r - f) / (1 - f))    # u rescaled: the z draw
-            i = dr.clip(mi.Int32(i0) + dr.select(r < f, 1, 0), 0, self.res[axis] - 1)
-            index += mi.UInt32(i) * stride
-            stride *= self.res[axis]
+        x = [dr.fma(p[a], self.scale[a], self.offset[a]) for a in range(3)]    # texel units
+        lo = [dr.floor(c) for c in x]
+        f = [c - l for c, l in zip(x, lo)]
+        w = dr.select(u < f[0], u / f[0], (u - f[0]) / (1 - f[0]))      # u rescaled after its x draw: the z draw
+        i = [dr.clip(l + dr.select(r < fa, 1.0, 0.0), 0, n - 1) for l, fa, r, n in zip(lo, f, (u, v, w), self.res)]
+        index = mi.UInt32(dr.fma(dr.fma(i[2], self.res[1], i[1]), self.res[0], i[0]))   # exact in float (< 2^24)
         out = []
         for values, n in self.packets:
             packet = dr.gather(mi.ArrayXf, values, index, inside, shape=(n, dr.width(index)))
@@ -132,18 +127,18 @@ class _Along:
         phases = dict(self.fixed)
         for j, wo in g.directional:
             if j not in phases:
-                phases[j] = _terms.phase_value(ctx, medium, p, self.w, mi.Vector3f(wo), inside)
+                phases[j] = _terms.phase_value(ctx, medium, p, self.w, mi.Vector3f(wo), inside)[0]
         for j, position in g.points:     # toward the light
-            phases[j] = _terms.phase_value(ctx, medium, p, self.w, dr.normalize(mi.Point3f(position) - p), inside)
+            phases[j] = _terms.phase_value(ctx, medium, p, self.w, dr.normalize(mi.Point3f(position) - p), inside)[0]
         nc, nsh = g.channels, g.nsh
-        channels = [min(i, nc - 1) for i in range(dr.size_v(mi.Spectrum))]
-        dots = []
+        s = []
         for c in range(nc):
-            dot = v[c * nsh] * self.y[0]
+            sc = v[c * nsh] * self.y[0]
             for k in range(1, nsh):
-                dot = dr.fma(v[c * nsh + k], self.y[k], dot)
-            dots.append(dot)
-        s = mi.Spectrum(*[dots[c] for c in channels])
-        for j, pv in phases.items():   # (a Spectrum, as Mitsuba's phase functions return)
-            s += pv * mi.Spectrum(*[v[nc * nsh + j * nc + c] for c in channels])
-        return dr.select(inside, albedo * sigma_t * dr.maximum(s, 0), 0)
+                sc = dr.fma(v[c * nsh + k], self.y[k], sc)
+            for j, pv in phases.items():
+                sc = dr.fma(pv, v[nc * nsh + j * nc + c], sc)
+            s.append(dr.maximum(sc, 0))
+        # (zero outside the grid: the fetches there are masked off)
+        s = s[0] if nc == 1 else mi.Spectrum(*[s[min(i, nc - 1)] for i in range(dr.size_v(mi.Spectrum))])
+        return albedo * sigma_t * s
