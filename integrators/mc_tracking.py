@@ -15,8 +15,10 @@ Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majora
   sigma_s alone) was measured 1.3-1.5x noisier per sample on Mitsuba's heterogeneous
   scenes at equal cost (``benchmarks/mitsuba_scenes.py``).
 * ``transmittance``: residual ratio tracking of a shadow ray across null-BSDF
-  surfaces (their ``eval_null_transmission``) and media changes (closed form
-  exp(-tau·l) in homogeneous media); an opaque surface ends it with T = 0.
+  surfaces (their ``eval_null_transmission``) and media changes; in homogeneous
+  media the closed form exp(-tau·l) while T >= SHADOW_T_MIN, delta tracking of the
+  rest, so that the intersection stops at the first sampled collision there
+  (``_homogeneous_cut``); an opaque surface ends it with T = 0.
 
 In the derivative modes both re-evaluate their weights attached and
 back-propagate them with the replayed remaining radiance (path replay,
@@ -28,6 +30,8 @@ import mitsuba as mi
 
 from .majorant import MajorantTables, medium_grid, dda_clip, dda_start, dda_majorant, dda_advance
 from .media import MediumLanes, scene_media
+
+SHADOW_T_MIN = 0.05     # below this transmittance a homogeneous shadow segment is delta tracked
 
 
 class Media:
@@ -68,18 +72,36 @@ def medium_interaction(p, d, t):
     return mei
 
 
-def _grey_flight(M, sampler, o, d, t0, t1, med, beta, L, δL, active, mode):
-    """Free flight in a homogeneous medium of grey tau, sampled exactly: s = -ln(1-u)/tau from t0.
+def grey_distance(M, sampler, o, d, med, active):
+    """(grey, t_col, maxt): lanes in a homogeneous medium of grey tau, their exact collision
+    distance t0 + s, s = -ln(1-u)/tau (inf elsewhere), drawn before the scene is intersected, and
+    how far that intersection must look: t_col where it lies inside the medium's box, so that the
+    BVH query stops there (volpath's ray.maxt), else inf."""
+    tab = M.tables
+    grey = mi.Bool(False)
+    t_col = maxt = mi.Float(dr.inf)
+    if tab.exact_flights:
+        grey = mi.Bool(active) & (med != 0) & dr.gather(mi.Bool, tab.grey, med, active)
+        grey, t0, t1 = dda_clip(tab, med, o, d, dr.inf, grey)
+        with dr.suspend_grad():
+            sigma_t, _, _ = M.lanes.properties(med, o + d * t0, grey)
+        mu = sigma_t[0]
+        s = -dr.log(1 - sampler.next_1d(grey)) / dr.select(mu > 0, mu, 1.0)
+        t_col = dr.select(grey & (mu > 0), t0 + s, dr.inf)
+        maxt = dr.select(t_col < t1, t_col, dr.inf)
+    return grey, t_col, maxt
+
+
+def _grey_flight(M, o, d, t0, t_col, t1, med, beta, L, δL, active, mode):
+    """Free flight in a homogeneous medium of grey tau, sampled exactly (``grey_distance``: t_col).
     A collision before t1 scores the emission C and scatters with weight albedo (the path ends
     where the albedo is 0); past t1 the weight is 1. In the derivative modes the ratios
     tau·T(s)/pdf(s) and T(l)/P(s > l) (value 1) are re-evaluated attached."""
     is_primal = mode == dr.ADMode.Primal
     with dr.resume_grad(when=not is_primal):
         sigma_t, albedo, emission = M.lanes.properties(med, o + d * t0, active)
-        mu = dr.detach(sigma_t[0])
-        s = -dr.log(1 - sampler.next_1d(active)) / dr.select(mu > 0, mu, 1.0)
-        col = active & (mu > 0) & (t0 + s < t1)
-        s = dr.select(col, s, t1 - t0)
+        col = active & (t_col < t1)
+        s = dr.select(col, t_col, t1) - t0
         ratio = dr.select(col, sigma_t, 1.0) * dr.exp(-sigma_t * s)
         ratio = ratio / dr.detach(dr.select(ratio > 0, ratio, 1.0))
         contrib = dr.select(col, beta * emission * ratio, 0.0)
@@ -94,8 +116,9 @@ def _grey_flight(M, sampler, o, d, t0, t1, med, beta, L, δL, active, mode):
 
 
 @dr.syntax
-def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode):
-    """Delta tracking along o + t·d, t < t_max, in each lane's medium ``med``.
+def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode, flight):
+    """Delta tracking along o + t·d, t < t_max, in each lane's medium ``med`` (``flight``: what
+    ``grey_distance`` drew before the intersection that gave t_max).
 
     Returns (t, scattered, absorbed, beta, L): the real-scattering distance where
     ``scattered``, ``absorbed`` where the path ended in the medium; the emission of
@@ -106,8 +129,8 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode):
     scattered, absorbed = mi.Bool(False), mi.Bool(False)
     beta, L = mi.Spectrum(beta), mi.Spectrum(L)
     if dr.hint(tab.exact_flights, mode="scalar"):
-        grey = ff & dr.gather(mi.Bool, tab.grey, med, ff)
-        t, scattered, absorbed, beta, L = _grey_flight(M, sampler, o, d, t, t1, med, beta, L, δL, grey, mode)
+        grey = ff & flight[0]
+        t, scattered, absorbed, beta, L = _grey_flight(M, o, d, t, flight[1], t1, med, beta, L, δL, grey, mode)
         ff &= ~grey
     if dr.hint(tab.tracked_flights, mode="scalar"):
         cell, t_next = dda_start(tab, med, o, d, t, ff)
@@ -157,6 +180,23 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode):
     return t, scattered, absorbed, beta, L
 
 
+def _homogeneous_cut(tab, sampler, o, d, rem, med, T, active):
+    """(cut, rate, depth) of a shadow segment in a homogeneous medium: exact over the first
+    ``depth`` = ln(max(T)/SHADOW_T_MIN)/rate of its length (while T stays above SHADOW_T_MIN),
+    delta tracking at ``rate`` (the smallest channel of tau) beyond, so that the intersection
+    stops at the tail's first collision ``cut`` = t0 + depth + s, s ~ Exp(rate) (T = 0 there;
+    inf where it lies past the medium's box or the lane is not homogeneous). A survivor's
+    exact exp(-tau·l) is divided by its survival probability exp(-rate·max(l - depth, 0))."""
+    hom = mi.Bool(active) & (med != 0) & dr.gather(mi.Bool, tab.homogeneous, med, active)
+    hom, t0, t1 = dda_clip(tab, med, o, d, rem, hom)
+    rate = dr.gather(mi.Float, tab.low, dr.gather(mi.UInt32, tab.offset, med, hom), hom)
+    hom &= rate > 0
+    depth = dr.maximum(dr.log(dr.max(T) / SHADOW_T_MIN), 0.0) / dr.select(hom, rate, 1.0)
+    s = -dr.log(1 - sampler.next_1d(hom)) / dr.select(hom, rate, 1.0)
+    cut = t0 + depth + s
+    return dr.select(hom & (cut < t1), cut, dr.inf), dr.select(hom, rate, 0.0), depth
+
+
 def _roulette(sampler, T, active):
     """Russian roulette on a small transmittance (pbrt-v4's rule: below 0.05, survive with 1/4)."""
     rr = active & (dr.max(T) < 0.05)
@@ -169,7 +209,7 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
 
     Per cell, the minorant c (control) is integrated exactly, exp(-c·l), and tentative
     collisions at rate mu - c weigh (mu - tau)/(mu - c) (Novák et al. 2014); a homogeneous
-    medium is thus exact. With ``adj`` (the contribution T multiplies) in backward mode,
+    medium is exact down to T = SHADOW_T_MIN and delta tracked below (``_homogeneous_cut``). With ``adj`` (the contribution T multiplies) in backward mode,
     back-propagates δL·adj·dr/r for every factor r (``adj`` already holds δL)."""
     is_primal = mode == dr.ADMode.Primal
     tab, lanes = M.tables, M.lanes
@@ -179,6 +219,9 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
     while active:
         shadow_ray = mi.Ray3f(o, d)
         shadow_ray.maxt = rem
+        if dr.hint(tab.closed_form, mode="scalar"):
+            cut, rate, depth = _homogeneous_cut(tab, sampler, o, d, rem, med, T, active)
+            shadow_ray.maxt = dr.minimum(rem, cut)
         si = scene.ray_intersect(shadow_ray, active)
         if dr.hint(len(lanes) > 0, mode="scalar"):
             t_end = dr.minimum(si.t, rem)
@@ -186,9 +229,11 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
             if dr.hint(tab.closed_form, mode="scalar"):
                 hom = rt & dr.gather(mi.Bool, tab.homogeneous, med, rt)
                 rt &= ~hom
-                with dr.resume_grad(when=not is_primal):    # exp(-tau·l)
+                killed = active & (cut < rem) & (si.t >= cut)
+                T[killed] = 0.0
+                with dr.resume_grad(when=not is_primal):    # exp(-tau·l) / P(no tail collision)
                     st, _, _ = lanes.properties(med, o + d * t, hom)
-                    T_hom = dr.exp(-st * (t1 - t))
+                    T_hom = dr.exp(rate * dr.maximum(t1 - t - depth, 0.0) - st * (t1 - t))
                     if dr.hint(not is_primal and adj is not None and dr.grad_enabled(T_hom), mode="scalar"):
                         dr.backward(T_hom * dr.detach(dr.select(hom & (T_hom != 0), adj / T_hom, 0.0)))
                     T[hom] = T * dr.detach(T_hom)

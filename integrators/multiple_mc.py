@@ -11,7 +11,7 @@ import mitsuba as mi
 from mitsuba.ad.integrators.common import RBIntegrator, mis_weight
 
 from .media import parameter_state, scene_media
-from .mc_tracking import Media, free_flight, medium_interaction, transmittance
+from .mc_tracking import Media, free_flight, grey_distance, medium_interaction, transmittance
 from .params import read_number, register_integrator
 
 NAME = "dvr_multiple_mc"
@@ -51,10 +51,12 @@ class MultipleMCIntegrator(RBIntegrator):
     * **free flight** by delta tracking against a majorant grid mu >= max_channel tau,
       walked by 3D-DDA (sparse media cost what their occupied cells cost); RGB extinction
       by history-aware spectral tracking (one grey majorant; see ``integrators.mc_tracking``);
-      a medium whose sigma_t is not a grid has one cell of Mitsuba's majorant;
+      a medium whose sigma_t is not a grid has one cell of Mitsuba's majorant; in a grey
+      homogeneous medium the flight is sampled exactly before the scene is intersected, and
+      the intersection stops at it (volpath's ``ray.maxt``);
     * **next-event estimation** from medium and surface vertices (smooth BSDF lobes) in one
       emitter sample; its shadow ray crosses null surfaces and media with residual ratio
-      tracking (exact in homogeneous media); combined with phase or BSDF sampling by MIS
+      tracking (in homogeneous media exact down to T = 0.05, delta tracked below); combined with phase or BSDF sampling by MIS
       (power heuristic), emitter hits weighted accordingly (full weight after a delta lobe);
     * **Russian roulette** on max(beta)·eta² after ``rr_depth`` vertices.
 
@@ -126,13 +128,17 @@ class MultipleMCIntegrator(RBIntegrator):
         while dr.hint(active, label="dvr_multiple_mc (%s)" % mode.name):
             active &= depth < max_depth
             cur = mi.Ray3f(o, d)
+            flight = None
+            if dr.hint(has_media, mode="scalar"):
+                flight = grey_distance(M, sampler, o, d, med, active)
+                cur.maxt = flight[2]
             si = scene.ray_intersect(cur, active)
 
             # ---- free flight through the lane's medium to the surface
             scattered, absorbed, t = mi.Bool(False), mi.Bool(False), mi.Float(0.0)
             if dr.hint(has_media, mode="scalar"):
                 t, scattered, absorbed, beta, L = free_flight(M, sampler, o, d, si.t, med, beta, L, δL,
-                                                              active, mode)
+                                                              active, mode, flight)
             active &= ~absorbed & dr.any(beta != 0)
             sc = active & scattered
             depth[sc] += 1
