@@ -14,8 +14,9 @@ Problems (``--problems``, default all; each row names the problem it came from):
                   fixed between re-solves (``fit_ms.HeldSolve``);
                 - MC + Adam as before (lr 0.1, 4 spp), and Mitsuba's tutorial (prbvolpath +
                   mi.ad.Adam);
-                - the grid fit as it stood at WARM_GRID_S, continued by MC + Adam
-                  (``integrators.mc_adjoint``'s decorrelated adjoint, a decaying learning rate).
+                - MC + Adam coarse to fine 8-16-32 with ``integrators.mc_adjoint``'s decorrelated
+                  adjoint, a learning rate per level and 16 spp (``fit_ms.EXTINCTION``), in
+                  TOTAL_S - EVAL_S (the fit's own setup and final render inside TOTAL_S).
 ``albedo``      An albedo grid under multiple scattering (known extinction), MC + Adam.
 
 Held-out scores. A deterministic model is scored at its targets' own spp and seed (the true

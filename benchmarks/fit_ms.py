@@ -1,8 +1,17 @@
 """The Monte Carlo problems of ``benchmarks.fit`` (``--problems multiple albedo``): the smoke under
 multiple scattering, targets by dvr_multiple_mc; the held-out score and its noise ceiling, the
-the grid-solver fit with its solve held between rounds, MC + Adam
-(cold, as before, and warm with the decorrelated adjoint of ``integrators.mc_adjoint``), and
-Mitsuba's tutorial. See ``benchmarks.fit``'s docstring for the rows.
+grid-solver fit with its solve held between rounds, MC + Adam as before, MC + Adam coarse to fine
+with the decorrelated adjoint of ``integrators.mc_adjoint`` and a rate per level, and Mitsuba's
+tutorial. See ``benchmarks.fit``'s docstring for the rows.
+
+Why the extinction fit needs coarse levels: at 32^3 the per-voxel Monte Carlo gradient is almost
+pure noise (8 views 32^2: two independent 4-spp gradients have cosine 0.001 at the flat start,
+0.004 at the truth; 64 spp: 0.03 and 0.01), and Adam, normalising each voxel by its own gradient
+scale, then moves every voxel by about the learning rate in a random direction per step. A coarse
+level pools the gradient of the fine voxels it spans (8^3: 64 of them), and the coarse grids hold
+what the held-out view needs (the truth resampled to 8^3 and back scores 31.8 dB, 16^3 41.0 dB).
+A render's cost is mostly tracing at 4 spp (8 views render + adjoint 1.1 s at 4 spp, 1.7-3.3 s at
+64 spp), so 16 spp costs little more than 4.
 """
 import time
 
@@ -16,7 +25,6 @@ SCORE_SPP = 4096   # held-out target and every held-out score (noise ceiling ~45
 TARGET_SEED, HELD_SEED, SCORE_SEED = 10 ** 6, 2 * 10 ** 6, 3 * 10 ** 6
 GRID_MODEL = "dvr_discrete_ordinates"
 GRID_PARAMS = {"order": 4, "resolution": 16, "gather": "trilinear"}  # deterministic lookups for L-BFGS
-WARM_GRID_S = 180  # the warm MC fit starts from the grid fit as it stood after this long
 GRID_LEVELS = (8, 16)  # L-BFGS rounds at these resolutions first, then at 32^3 (the march's cost ~ resolution)
 TAU_CAP = 4 * SMOKE_TAU  # a prior bound on the grid fit's extinction (opaque voxels are unconstrained)
 ROUND_STEPS = 25   # L-BFGS steps between re-solves (each round recompiles the solver step)
@@ -25,7 +33,8 @@ TV_WEIGHT = 1e-5   # chosen by benchmarks/fit_views.py for this smoke at 8 orbit
 TOTAL_S = 300      # each fit of the multiple-scattering problem (the issue's 5 minutes)
 TUTORIAL_LR = 0.02 # the tutorial's Adam learning rate (grid values in [0, 1], medium scale SMOKE_TAU)
 MC_LR = 0.1        # MC + Adam as before: learning rate on log(sigma_t), 4 spp
-REFINE = {"learning_rate": 0.03, "end": 0.003, "decay": 0.98, "spp": 4, "majorant_margin": 0.5}
+EVAL_S = 10        # of an MC fit's TOTAL_S: its setup, the step past the deadline, the 16-spp training-view render
+EXTINCTION = {"learning_rate": [0.1, 0.05, 0.01], "spp": 16, "c2f": [8, 16]}   # a rate per level: 8^3, 16^3, 32^3
 ALBEDO = {"learning_rate": 0.1, "end": 0.01, "decay": 0.99, "spp": 4, "seconds": 300, "c2f": [8, 16]}
 
 
@@ -112,14 +121,14 @@ def set_sigma_t(mi, scene, grid):
 
 def grid_fit(P, start, budget):
     """L-BFGS on the grid solver's model from ``start``, in rounds of ROUND_STEPS between re-solves;
-    also returns the (time, 32^3 grid) after every round."""
+    also returns each round's resolution, steps, loss and time."""
     from optical_models.fitting import fit as F
     om, mi, vol = P.om, P.mi, P.vol
     grid = np.minimum(start, TAU_CAP)
     scene = smoke_scene(om, mi, vol, GRID_MODEL, sigma_t=grid, albedo=P.albedo, integrator_params=GRID_PARAMS)
     integrator = scene.integrator()
     held = HeldSolve(integrator)
-    t0, rounds, steps, snapshots = time.perf_counter(), [], 0, []
+    t0, rounds, steps = time.perf_counter(), [], 0
     levels = list(GRID_LEVELS)
     while time.perf_counter() - t0 < budget:
         n = levels.pop(0) if levels else vol.data.shape[0]
@@ -137,9 +146,8 @@ def grid_fit(P, start, budget):
         rounds.append({"resolution": list(shape), "steps": r.timings["steps"], "loss": r.final_loss,
                        "train_psnr_db": r.train_psnr, "t_s": time.perf_counter() - t0})
         print("grid fit round", rounds[-1], flush=True)
-        snapshots.append((rounds[-1]["t_s"], np.maximum(F.resample(grid[..., None], vol.data.shape + (1,))[..., 0], 0)))
     grid = np.maximum(F.resample(grid[..., None], vol.data.shape + (1,))[..., 0], 0)
-    return grid, time.perf_counter() - t0, rounds, steps, held.solves, snapshots
+    return grid, time.perf_counter() - t0, rounds, steps, held.solves
 
 
 def grid_own_score(P, grid):
@@ -159,7 +167,8 @@ def decaying(cfg):
 
 
 def mc_adam(P, key, start, budget, cfg, coarse_to_fine=None, sigma_t=None, tv_weight=0.0):
-    """MC + Adam with the decorrelated adjoint (``integrators.mc_adjoint``) and a decaying rate."""
+    """MC + Adam with the decorrelated adjoint (``integrators.mc_adjoint``): a rate per level
+    (``cfg["learning_rate"]`` a list) or one decaying rate."""
     from integrators.mc_adjoint import decorrelated
     from optical_models.fitting import fit as F
     fitted_albedo = key == "albedo"
@@ -168,7 +177,8 @@ def mc_adam(P, key, start, budget, cfg, coarse_to_fine=None, sigma_t=None, tv_we
     model = decorrelated(max_depth=-1, majorant_margin=cfg.get("majorant_margin", 0.05))
     t = time.perf_counter()
     r = F.fit(scene, list(P.targets), P.sensors, params={key: None}, model=model, optimiser="adam",
-              max_steps=100000, spp=cfg["spp"], learning_rate=decaying(cfg), time_budget_s=budget,
+              max_steps=100000, spp=cfg["spp"], time_budget_s=budget,
+              learning_rate=cfg["learning_rate"] if isinstance(cfg["learning_rate"], list) else decaying(cfg),
               coarse_to_fine=coarse_to_fine, render_full_grid=bool(coarse_to_fine), progress=False,
               seed=7, eval_spp=16, tv_weight=tv_weight)
     return r.values[next(iter(r.values))][..., 0], time.perf_counter() - t, r
@@ -191,7 +201,7 @@ def multiple_scattering(om, mi, dr, vol):
     problem = "smoke extinction 32^3 under multiple scattering (albedo %g, sun + sky), %d views %dx%d" % (
         ALBEDO_MS, VIEWS, SIZE, SIZE)
     flat = np.full(vol.data.shape, 0.1 * SMOKE_TAU, np.float32)
-    grid, gwall, rounds, steps, solves, snapshots = grid_fit(P, flat, TOTAL_S)
+    grid, gwall, rounds, steps, solves = grid_fit(P, flat, TOTAL_S)
     rows = [P.row(problem, "%s S%d" % (GRID_MODEL, GRID_PARAMS["order"]),
                   "optimistix lbfgs from the flat start, in rounds of %d steps with the %d^3 S4 solve held between "
                   "rounds (%d solves), %s then 32^3, %d spp, TV %g" % (
@@ -205,14 +215,11 @@ def multiple_scattering(om, mi, dr, vol):
     base, twall, iters = tutorial_baseline(om, mi, dr, P, TOTAL_S, 4)
     rows.append(P.row(problem, "prbvolpath (heterogeneous)", "Mitsuba tutorial: mi.ad.Adam lr %g, upsample "
                       "8-16-32" % TUTORIAL_LR, base, P.albedo, twall, vol.data, steps=iters))
-    t_start, start = max((s for s in snapshots if s[0] <= WARM_GRID_S), key=lambda s: s[0], default=snapshots[0])
-    warm, mwall, r = mc_adam(P, "sigma_t", start, max(TOTAL_S - t_start, 1), REFINE, tv_weight=TV_WEIGHT)
-    rows.append(P.row(problem, "%s S4, then dvr_multiple_mc" % GRID_MODEL,
-                      "the grid fit above as it stood at %.0f s, then optimistix adam on log(sigma_t): decorrelated "
-                      "adjoint (mc_adjoint), lr %g decaying x%g per step to %g, %d spp, majorant margin %g, TV %g"
-                      % (t_start, REFINE["learning_rate"], REFINE["decay"], REFINE["end"], REFINE["spp"],
-                         REFINE["majorant_margin"], TV_WEIGHT), warm, P.albedo, t_start + mwall, vol.data, fit=r,
-                      grid_stage_s=t_start, mc_stage_s=mwall))
+    c2f, mwall, r = mc_adam(P, "sigma_t", flat, TOTAL_S - EVAL_S, EXTINCTION, coarse_to_fine=EXTINCTION["c2f"])
+    rows.append(P.row(problem, "dvr_multiple_mc", "optimistix adam on log(sigma_t), decorrelated adjoint (mc_adjoint), "
+                      "flat start, coarse-to-fine 8-16-32 (rendered at 32^3), lr %s per level, %d spp"
+                      % ("/".join("%g" % x for x in EXTINCTION["learning_rate"]), EXTINCTION["spp"]),
+                      c2f, P.albedo, mwall, vol.data, fit=r))
     return rows
 
 

@@ -181,6 +181,8 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
               adam for Monte Carlo renders, lm for <= LM_MAX_PARAMS unknowns, else lbfgs.
     coarse_to_fine: grid resolutions (largest axis) fitted before the full one.
     max_steps: solver steps per level; time_budget_s caps the whole fit.
+    learning_rate: Adam's rate (a float or an optax schedule), or a list of them, one per
+              coarse-to-fine level (a fine level's per-voxel Monte Carlo gradient is noisier).
     held_out: (sensor, target image) scored after the fit (PSNR, RMSE).
     lm_solver: Levenberg-Marquardt's linear solve: 'qr' (the dense Jacobian, one
               forward-mode render per unknown, solved exactly) or 'cg' (matrix-free
@@ -299,12 +301,16 @@ def _levelled(renderer, target, keys, init, loss, parameterisation, tv_weight, b
     run = Run(renderer, target, keys, loss, parameterisation, tv_weight, budget, progress)
     run.dense = optimiser == "lm" and lm_solver == "qr"
     levels = _levels(init, coarse_to_fine)
+    rates = list(learning_rate) if isinstance(learning_rate, (list, tuple)) else [learning_rate] * len(levels)
+    if len(rates) != len(levels):
+        raise InputError("learning_rate: %d rates for %d coarse-to-fine levels (one per level, the full grid "
+                         "last)" % (len(rates), len(levels)))
     run.render_shape = dict(levels[-1]) if render_full_grid else None
     values = {k: init[k] for k in keys}
     with catch_sigint(run):
         for li, shapes in enumerate(levels):
             values = {k: resample(values[k], shapes[k]) for k in keys}
-            solver = make_solver(optimiser, learning_rate, cg_steps, lm_solver)
+            solver = make_solver(optimiser, rates[li], cg_steps, lm_solver)
             values = run.level(li, len(levels), values, solver, optimiser, max_steps, stochastic)
             if run.stop:
                 break
