@@ -118,15 +118,15 @@ def _wavefronts(shape, signs):
     iz, iy, ix = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
     pos = [ix.ravel(), iy.ravel(), iz.ravel()]
     nslot, K = (nx + ny + nz - 2) * nu * nv, len(signs)
-    gather = np.empty((K, nslot), np.int32)
+    k_all = np.arange(K)[:, None]
+    gather = np.broadcast_to(k_all * (n + 1) + n, (K, nslot)).astype(np.int32)
     back = np.empty((K, n), np.int32)
-    for k, sg in enumerate(signs):
+    for sg in set(signs):                                    # the octants
+        ks = np.asarray([k for k, t in enumerate(signs) if t == sg])[:, None]
         f = [p if s > 0 else size[a] - 1 - p for a, (p, s) in enumerate(zip(pos, sg))]
         wave = f[0] + f[1] + f[2]
-        slot = (wave * nu + f[u]) * nv + f[v]
-        gather[k] = k * (n + 1) + n
-        gather[k, slot] = k * (n + 1) + np.arange(n)
-        back[k] = (wave * K + k) * nu * nv + f[u] * nv + f[v]
+        gather[ks, ((wave * nu + f[u]) * nv + f[v])[None]] = ks * (n + 1) + np.arange(n)[None]
+        back[ks[:, 0]] = (wave[None] * K + ks) * nu * nv + (f[u] * nv + f[v])[None]
     gather = np.ascontiguousarray(gather.reshape(K, -1, nu * nv).transpose(1, 0, 2))
     s, i, j = np.meshgrid(np.arange(nx + ny + nz - 2), np.arange(nu), np.arange(nv), indexing="ij")
     fw = s - i - j
@@ -237,7 +237,8 @@ def _transmittances(medium, dirs):
     return jax.vmap(one)(jnp.asarray(dirs, jnp.float32))
 
 
-def _probe(transport, args, psi, steps):
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _probe(dims, args, psi, steps):
     """``steps`` source iterations from psi and the spectral radius rho of K psi = Sweep(a·tau·P psi)
     from their changes Δ_k = psi_k+1 - psi_k = K Δ_k-1: the ratios r_k = ||Δ_k|| / ||Δ_k-1|| of this
     power iteration rise slowly towards rho from the first-collision start (6^3 cube, albedo 0.99, S2:
@@ -246,7 +247,7 @@ def _probe(transport, args, psi, steps):
     ratio.  Returns (psi, rho; nan for fewer than 2 steps)."""
     changes = []
     for _ in range(steps):
-        nxt = transport(psi, args)
+        nxt = _transport(dims)(psi, args)
         changes.append(jnp.linalg.norm(nxt - psi))
         psi = nxt
     r = [c / jnp.maximum(p, 1e-30) for p, c in zip(changes, changes[1:])]
@@ -297,6 +298,40 @@ def _newton_krylov(dims, args, restart, max_sweeps, psi, tol):
     return p, sweeps, ok
 
 
+def _hashable(phase):
+    """The phase spec as nested tuples (a static argument of the jitted set-up)."""
+    return tuple(_hashable(v) for v in phase) if isinstance(phase, (list, tuple)) else phase
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _sources(order, phase, shape, scat, emission, components, fluence, q1_sky):
+    """q0 = a·tau·q1 + C·tau [K, N, C] (q1: the first-collision source of the lights, their
+    ``grid.direct_fluence`` components and fluence, and of the sky, q1_sky), qf = a·tau·q1 of the lights
+    alone and their slopes (``grid.first_collision_slopes``)."""
+    dirs, wts = level_symmetric(order)
+    q1 = jnp.zeros((len(wts),) + scat.shape, jnp.float32)
+    for d, phi in components:
+        lobe = _normalised_lobe(phase, dirs, wts, jnp.reshape(d, (-1, 3)))       # [K, 1 or N]
+        q1 = q1 + lobe[..., None] * phi[None]
+    qf = scat[None] * q1
+    return scat[None] * (q1 + q1_sky) + emission[None], qf, grid.first_collision_slopes(fluence, shape)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _fields(dims, shape, V, psi, args, wj, flux, dirs, sig, phi_d, phi_sky, emission):
+    """One more sweep of psi (its relative residual and the escaping power) and the solution's fields."""
+    q0, b, scat, P, cf = args[:5]
+    nxt, faces = _sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:], faces=True)
+    fluence_c = jnp.einsum("k,knc->nc", wj, psi)
+    return {"residual": jnp.max(jnp.abs(nxt - psi)) / jnp.maximum(jnp.max(jnp.abs(nxt)), 1e-30),
+            "escape": jnp.einsum("k,ka,akc->c", wj, flux, faces),
+            "scatter": scat * (fluence_c + phi_d + phi_sky) / (4 * np.pi),
+            "flux_ms": jnp.einsum("k,ka,knc->anc", wj, dirs, psi),
+            "first_collision": jnp.sum(scat * (phi_d + phi_sky), 0) * V,
+            "emitted": jnp.sum(emission, 0) * V * 4 * np.pi,
+            "absorbed": jnp.sum((sig - scat) * fluence_c, 0) * V}
+
+
 def _max_optical_depth(medium):
     sig = np.asarray(medium.sigma_t)
     sx, sy, sz = medium.spacing
@@ -335,23 +370,18 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     local, sky = grid.split_lights(lights)
     direct = grid.direct_fluence(medium, local)
     wj = jnp.asarray(wts, jnp.float32)
-    q1 = jnp.zeros((len(wts), n, nc), jnp.float32)
-    for d, phi in direct.components:
-        lobe = _normalised_lobe(phase, dirs, wts, jnp.reshape(d, (-1, 3)))       # [K, 1 or N]
-        q1 = q1 + lobe[..., None] * phi[None]
-    qf = scat[None] * q1
-    slope = grid.first_collision_slopes(direct.fluence, shape)
     phi_sky = jnp.zeros((n, nc), jnp.float32)
-    sky_rad = 0.0
+    q1_sky, sky_rad = 0.0, 0.0
     if sky is not None:
         L = grid.per_channel(sky.radiance, nc, "radiance")
         sd, sw = grid.fibonacci_sphere(sky_directions)
         lobe = _normalised_lobe(phase, dirs, wts, jnp.asarray(sd, jnp.float32))  # [K, J]
         tj = _transmittances(medium, sd) * L                                     # [J, N, C]
         phi_sky = jnp.einsum("j,jnc->nc", jnp.asarray(sw, jnp.float32), tj)
-        q1 = q1 + jnp.einsum("kj,jnc->knc", lobe * jnp.asarray(sw, jnp.float32)[None], tj)
+        q1_sky = jnp.einsum("kj,jnc->knc", lobe * jnp.asarray(sw, jnp.float32)[None], tj)
         sky_rad = _transmittances(medium, dirs) * L
-    q0 = scat[None] * q1 + emission.reshape(n, nc)[None]
+    q0, qf, slope = _sources(order, _hashable(phase), shape, scat, emission.reshape(n, nc), direct.components,
+                             direct.fluence, q1_sky)
     P = jnp.asarray(phase_matrix(phase, dirs, wts) * wts[None, :], jnp.float32)    # [K, K] incl. w_l
 
     signs = tuple(tuple(int(v) for v in np.sign(dk)) for dk in dirs)
@@ -371,7 +401,7 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     rho, probe = None, 0
     if method == "auto":       # the first source iterations measure rho (< 2 of them: source iteration)
         probe = max(0, min(PROBE, max_iter - 1))
-        psi, rho = _probe(transport, cst, psi, probe)
+        psi, rho = _probe(dims, cst, psi, probe)
         method = "source_iteration" if probe < 2 or (grid.concrete(rho) and float(rho) < rho_switch) else "gmres"
     solver = optx.FixedPointIteration(rtol=tol, atol=tol * 1e-3 * scale)
     adj = optx.ImplicitAdjoint(linear_solver=krylov.Krylov(tol, restart, max_iter))
@@ -385,35 +415,26 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
         # one more source iteration: the verified result, and gradients
         psi = optx.fixed_point(transport, solver, psi, args, max_steps=1, throw=False, adjoint=adj).value
         steps = probe + steps + 1
-    q = q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi)
-    nxt, faces = _sweep(dims, q, b, cf, mask, gather, back, cu, faces=True)  # faces [3 (u, v, w), K, C]
-    residual = jnp.max(jnp.abs(nxt - psi)) / jnp.maximum(jnp.max(jnp.abs(nxt)), 1e-30)
-    if ok is None:
-        ok = residual <= tol
     area = np.asarray([sp[1] * sp[2], sp[0] * sp[2], sp[0] * sp[1]])
     flux = jnp.asarray((np.abs(dirs) * area[None, :])[:, list(axes)], jnp.float32)              # [K, 3]
-    escape = jnp.einsum("k,ka,akc->c", wj, flux, faces)
-    V = medium.voxel_volume
-    fluence_c = jnp.einsum("k,knc->nc", wj, psi)
-    total = fluence_c + direct.fluence.reshape(n, nc) + phi_sky
-    scatter = (scat * total / (4 * np.pi)).reshape(shape + (nc,))
+    f = _fields(dims, shape, medium.voxel_volume, psi, args, wj, flux, jnp.asarray(dirs, jnp.float32), sig,
+                direct.fluence.reshape(n, nc), phi_sky, emission.reshape(n, nc))
+    residual = f.pop("residual")
+    if ok is None:
+        ok = residual <= tol
     radiance = psi.reshape((len(wts),) + shape + (nc,))
     if sky is not None:
         sky_rad = sky_rad.reshape(radiance.shape)
         radiance = radiance + sky_rad
-    info = {"escape": escape,
-            "first_collision": jnp.sum(scat * (direct.fluence.reshape(n, nc) + phi_sky), 0) * V,
-            "emitted": jnp.sum(emission.reshape(n, nc), 0) * V * 4 * np.pi,
-            "absorbed": jnp.sum((sig - scat) * fluence_c, 0) * V,
-            "order": order, "sky_radiance": sky_rad}
+    scatter, flux_ms = f.pop("scatter"), f.pop("flux_ms")
+    info = dict(f, order=order, sky_radiance=sky_rad)
     if rho is not None:
         info["spectral_radius"] = rho
-    sol = grid.Solution(medium, emission, (medium.albedo * medium.sigma_t * direct.fluence / (4 * np.pi)),
-                        scatter, "ordinates/S%d/%s" % (order, method), steps, residual,
+    sol = grid.Solution(medium, emission, (scat * direct.fluence.reshape(n, nc) / (4 * np.pi)).reshape(shape + (nc,)),
+                        scatter.reshape(shape + (nc,)), "ordinates/S%d/%s" % (order, method), steps, residual,
                         ok, info=info, radiance=radiance,
                         directions=dirs, weights=wts, phase=phase, direct_components=direct.components,
                         sky=(scat * phi_sky / (4 * np.pi)).reshape(shape + (nc,)),
-                        flux_ms=jnp.einsum("k,ka,knc->anc", wj, jnp.asarray(dirs, jnp.float32),
-                                           psi).reshape((3,) + shape + (nc,)))
+                        flux_ms=flux_ms.reshape((3,) + shape + (nc,)))
     return grid.finish(sol, t0, max_iter, hint="raise max_iter" + ("" if method == "gmres" else
                                                                   " or use method='gmres'"))

@@ -121,11 +121,13 @@ def to_boundary(medium, p_grid, d):
     return jnp.min(jnp.where(jnp.abs(dg) > 1e-12, t, jnp.inf), axis=1)
 
 
+@jax.jit
 def transmittance_from(medium, d, tmax=None, points=None):
     """Voxel-averaged transmittance of light propagating along d [R, 3] into each voxel (R = all).
 
     exp(-optical depth from the voxel back along -d to the boundary, or tmax) times the in-voxel
-    average (1 - e^-x)/x with x = tau·mean chord.  Returns [R, C].
+    average (1 - e^-x)/x with x = tau·mean chord.  Returns [R, C].  (One program: eagerly its ~25
+    small operations cost a solve's first call 1.2 s of lowering and cache look-ups at 32³.)
     """
     p = grid_points(medium) if points is None else points
     back = -d
