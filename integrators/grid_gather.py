@@ -43,7 +43,7 @@ class GridScatter:
         self.nsh = (order + 1) ** 2
         with dr.resume_grad():   # the march may be built under suspend_grad (a primal pass)
             if stochastic:
-                self.packets = packets(radiance)
+                self.packets, self.stored = packets(radiance), int(radiance.shape[3])
             else:
                 self.texture = mi.Texture3f(radiance, use_accel=False, filter_mode=dr.FilterMode.Linear)
         self.directional, self.points = [], []      # (j, toward the light: -its direction / its position)
@@ -88,7 +88,7 @@ class GridScatter:
         out = []
         for values, n in self.packets:
             packet = dr.gather(mi.ArrayXf, values, index, inside, shape=(n, dr.width(index)))
-            out += [packet[k] for k in range(n)]
+            out += [packet[k] for k in range(min(n, self.stored - len(out)))]   # (not the padding)
         return out
 
 
