@@ -149,14 +149,20 @@ def run_scene(name, scene, spp_ref, spp, log):
 
 EQUAL_ERROR = {"scenes": {"cube": "HG cube: dvr sigma_t 1.5 over [-1, 1]^3 (optical depth 3 across), albedo 0.9, HG g 0.5",
                           "smoke": "the smoke scene above (isotropic, albedo 0.9), S8 on it resampled to 32³"},
-               "grid": ("dvr_discrete_ordinates", {"order": 8, "resolution": R32}), "mc_spp": (16, 256, 1024)}
+               "grid": ("dvr_discrete_ordinates", {"order": 8, "resolution": R32, "tol": 1e-2}), "mc_spp": (16, 256, 1024)}
 
 
 def equal_error(name, size, spp_ref, spp, log):
     """S8 at 32³ against dvr_multiple_mc at equal relative L2 error, both measured in this run: the grid's
     error e_g (reference noise removed) at ``spp``, its time solve_s + a warm render's; MC's warm time and
     error at each of mc_spp, and MC's time for e_g from its largest-spp point, t·(e_mc/e_g)² (MC noise
-    ~ 1/sqrt(spp); its bias is 0). cold_s: the grid's first render, compilation included."""
+    ~ 1/sqrt(spp); its bias is 0). cold_s: the grid's first render, compilation included. solve_s is the
+    process's first solve (JAX compilation included, or loaded from the persistent cache when an earlier
+    process compiled the same programs: jax_cache_entries counts its files at the start);
+    warm_solve_s: the same solve again by a second integrator in this process (compiled), ratio_warm
+    with it (MC's times are warm too). The solve's tol 1e-2 (default 1e-4) is matched to the grid's own
+    error: against a tol-1e-6 solve its scatter field is off by 0.10% (cube, 9 sweeps) and 0.13% (smoke,
+    38 sweeps) in relative L2, where the images' errors are 1.7% and 7.5%."""
     import mitsuba as mi
     scene = cube_scene(size, 1.5, {"type": "hg", "g": 0.5}) if name == "cube" else smoke_scene(size)
     log("scene %s" % name)
@@ -164,12 +170,15 @@ def equal_error(name, size, spp_ref, spp, log):
     noise = refinfo["noise_rel_l2"]
     model, params = EQUAL_ERROR["grid"]
     integ = mi.load_dict(dict(type=model, **params))
+    again = mi.load_dict(dict(type=model, **params))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         x, cold = timed_render(scene, integ, spp, 1)
         _, warm = timed_render(scene, integ, spp, 2)
+        timed_render(scene, again, spp, 3)
     e_grid = _err(x, ref, noise, 0.0)[0]
     t_grid = float(integ.solution.solve_time) + warm
+    t_again = float(again.solution.solve_time) + warm
     mc = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1})
     timed_render(scene, mc, 1, 0)                                            # compile
     points = []
@@ -181,11 +190,19 @@ def equal_error(name, size, spp_ref, spp, log):
     t_mc = last["warm_s"] * (last["rel_l2"] / max(e_grid, 1e-9)) ** 2
     out = {"description": EQUAL_ERROR["scenes"][name], "reference": refinfo, "grid": {
         "model": model, "params": params, "spp": spp, "rel_l2": e_grid, "solve_s": float(integ.solution.solve_time),
-        "warm_render_s": warm, "cold_s": cold, "time_s": t_grid, "iterations": int(np.max(integ.solution.iterations))},
-        "mc": points, "mc_time_at_grid_error_s": t_mc, "ratio": t_grid / t_mc}
-    log("  %s %s: error %.4f, solve %.1f s + render %.2f s (cold %.1f s); MC for that error %.2f s; ratio %.1f"
-        % (model, params, e_grid, out["grid"]["solve_s"], warm, cold, t_mc, out["ratio"]))
+        "warm_solve_s": float(again.solution.solve_time), "warm_render_s": warm, "cold_s": cold, "time_s": t_grid,
+        "iterations": int(np.max(integ.solution.iterations)), "method": integ.solution.method},
+        "mc": points, "mc_time_at_grid_error_s": t_mc, "ratio": t_grid / t_mc, "ratio_warm": t_again / t_mc}
+    log("  %s %s: error %.4f, solve %.1f s (again %.1f s) + render %.2f s (cold %.1f s); MC for that error "
+        "%.2f s; ratio %.2f (warm solve %.2f)" % (model, params, e_grid, out["grid"]["solve_s"], out["grid"]["warm_solve_s"],
+                                                  warm, cold, t_mc, out["ratio"], out["ratio_warm"]))
     return out
+
+
+def _jax_cache_entries():
+    import jax
+    d = jax.config.jax_compilation_cache_dir
+    return len(list(pathlib.Path(d).glob("*"))) if d and pathlib.Path(d).is_dir() else 0
 
 
 def chart(result):
@@ -244,6 +261,8 @@ def main(argv=None):
     om.use()
     if a.equal_error:
         meta = bench.bench_metadata(a.size, False)
+        import optical_models.solvers  # noqa: F401  (configures the persistent JAX cache)
+        meta.update(jax_cache_entries=_jax_cache_entries())
         meta.update(scenes={n: dict(equal_error(n, a.size, a.spp_ref, a.spp, print), spp_ref=a.spp_ref)
                             for n in a.scenes.split(",")})
         path = pathlib.Path(__file__).parent / "results" / "grid_solvers_equal_error.json"
