@@ -118,16 +118,17 @@ def _wavefronts(shape, signs):
     iz, iy, ix = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
     pos = [ix.ravel(), iy.ravel(), iz.ravel()]
     nslot, K = (nx + ny + nz - 2) * nu * nv, len(signs)
-    k_all = np.arange(K)[:, None]
-    gather = np.broadcast_to(k_all * (n + 1) + n, (K, nslot)).astype(np.int32)
-    back = np.empty((K, n), np.int32)
-    for sg in set(signs):                                    # the octants
-        ks = np.asarray([k for k, t in enumerate(signs) if t == sg])[:, None]
+    octants = sorted(set(signs))
+    cells, slots = np.empty((len(octants), nslot), np.int32), np.empty((len(octants), n), np.int32)
+    for o, sg in enumerate(octants):
         f = [p if s > 0 else size[a] - 1 - p for a, (p, s) in enumerate(zip(pos, sg))]
-        wave = f[0] + f[1] + f[2]
-        gather[ks, ((wave * nu + f[u]) * nv + f[v])[None]] = ks * (n + 1) + np.arange(n)[None]
-        back[ks[:, 0]] = (wave[None] * K + ks) * nu * nv + (f[u] * nv + f[v])[None]
-    gather = np.ascontiguousarray(gather.reshape(K, -1, nu * nv).transpose(1, 0, 2))
+        slots[o] = ((f[0] + f[1] + f[2]) * nu + f[u]) * nv + f[v]
+        cells[o] = n
+        cells[o, slots[o]] = np.arange(n)
+    o = np.asarray([octants.index(t) for t in signs])
+    k = np.arange(K, dtype=np.int32)
+    gather = cells.reshape(len(octants), -1, nu * nv)[o].transpose(1, 0, 2) + (k * (n + 1))[None, :, None]
+    back = (slots[o] // (nu * nv) * K + k[:, None]) * nu * nv + slots[o] % (nu * nv)
     s, i, j = np.meshgrid(np.arange(nx + ny + nz - 2), np.arange(nu), np.arange(nv), indexing="ij")
     fw = s - i - j
     valid = (fw >= 0) & (fw < nw)
@@ -163,18 +164,17 @@ def exponential_closure(x, lam):
     return 1.0 - R - _theta(x) * x * R
 
 
-def _to_layout(a, gather, dims, pad):
-    """a [F, K, N, C] (fields per direction and cell) -> [W, F, K, nu, nv, C] in the sweep layout
-    (``_wavefronts``), empty slots = pad [F, 1]."""
-    F, K, n, nc = a.shape
-    a = jnp.concatenate([a, jnp.broadcast_to(jnp.asarray(pad, a.dtype)[:, None, None, None], (F, K, 1, nc))], 2)
-    out = jnp.moveaxis(a.reshape(F, K * (n + 1), nc)[:, gather], 0, 1)
-    return out.reshape((gather.shape[0], F, K) + dims[:2] + (nc,))
+def _to_layout(a, gather, dims, pad=0.0):
+    """a [K, N, C] (per direction and cell) -> [W, K, nu, nv, C] in the sweep layout (``_wavefronts``),
+    empty slots = pad."""
+    K, n, nc = a.shape
+    a = jnp.concatenate([a, jnp.full((K, 1, nc), pad, a.dtype)], 1)
+    return a.reshape(K * (n + 1), nc)[gather].reshape(gather.shape[:2] + dims[:2] + (nc,))
 
 
 def sweep_coefficients(sig, qf, slope, c, sign, gather, axes, dims):
     """What a sweep needs besides its source, per direction and cell, in the sweep layout (``_wavefronts``):
-    cf [W, 4, K, nu, nv, C] = (tau, 1/θ_u, 1/θ_v, 1/θ_w) and b [W, 3, K, nu, nv, C] = beta_a·qf/tau
+    cf = (tau, 1/θ_u, 1/θ_v, 1/θ_w) and b = (beta_a·qf/tau for a = u, v, w), each [W, K, nu, nv, C]
     (``exponential_closure``: the lights' first-collision source qf [K, N, C], falling as e^(-slope_a)
     per cell, slope [3, N, C]); c [K, 3] = |Ω_a|/Δ_a and sign [K, 3] of Ω (numpy), axis order (u, v, w).
     θ and beta depend on a direction only through (c_a, sign_a), a few distinct pairs per axis: each is
@@ -197,9 +197,8 @@ def _coefficients(keys, dims, sig, qf, slope, gather):
         lam = jnp.clip(-pairs[:, 1, None, None] * slope[a][None], -30.0, 30.0)
         r.append((1.0 / _theta(x))[which])
         b.append(exponential_closure(x, lam)[which] * rf)
-    cf = jnp.stack([jnp.broadcast_to(sig, qf.shape)] + r)             # [4, K, N, C]
-    empty = np.asarray([0.0, 2.0, 2.0, 2.0])                          # empty slots: tau 0, θ 1/2 (never read)
-    return _to_layout(cf, gather, dims, empty), _to_layout(jnp.stack(b), gather, dims, np.zeros(3))
+    cf = [_to_layout(jnp.broadcast_to(sig, qf.shape), gather, dims)]   # empty slots: tau 0, θ 1/2 (never read)
+    return tuple(cf + [_to_layout(v, gather, dims, 2.0) for v in r]), tuple(_to_layout(v, gather, dims) for v in b)
 
 
 @functools.partial(jax.jit, static_argnums=(0,), static_argnames=("faces",))
@@ -209,7 +208,7 @@ def _sweep(dims, q, b, cf, mask, gather, back, c, faces=False):
     psi [K, N, C] and, with ``faces``, the outflow through the grid's downwind faces per axis (u, v, w)
     and direction, [3, K, C]."""
     K, n, nc = q.shape
-    qs = _to_layout(q[None], gather, dims, np.zeros(1))[:, 0]                 # [W, K, nu, nv, C]
+    qs = _to_layout(q, gather, dims)                                          # [W, K, nu, nv, C]
     cc = [c[:, a, None, None, None] for a in range(3)]
 
     def step(carry, xs):
@@ -265,7 +264,14 @@ def _probe(dims, args, psi, steps):
 #   0.9       70  0.78 s 4e-6    23  0.77 s 3e-6     98  13.6 s 8e-7       28  4.2 s 3e-6     0.87
 #   0.99     138  0.87 s 1e-4    31  0.97 s 8e-6    329  42.2 s 9e-5       55  9.8 s 8e-6     0.96
 #   0.999    154  0.97 s 2e-4    33  0.83 s 7e-6    441  30.7 s 4e-4       64  5.1 s 1e-5     0.97
-# (source iteration's change criterion stops early when rho -> 1: its error is ~ change/(1 - rho)).
+# (source iteration's change criterion stops early when rho -> 1: its error is ~ change/(1 - rho); the
+# times are those of 531faa3's sweeps, which gathered and scattered index tables at every wavefront).
+# Profile, 32^3 S8 (80 directions, 94 wavefronts of 32x32 slots), the equal-error benchmark's delta-M HG-0.5
+# cube, one channel, sun, tol 1e-4, 2 shared cores at load ~7.5, 531faa3 -> now, in consecutive processes:
+# one sweep 1.2-1.55 s -> 0.21-0.23 s; second solve in a process 31.9-35.9 s -> 4.9-5.6 s (16 source it. +
+# 4 probe + 2 sweeps -> 12 + 4 probe + 2; now 0.7 s of it lays out the coefficients); first solve with an
+# empty JAX cache 44.7 s -> 14.9 s (compilation 12.8 -> 9.3 s), with the persistent cache filled 40.0 s ->
+# 6.6 s.  The phase-matrix product (80x80 per cell) is 5-30 ms of a sweep: the wavefront steps are the cost.
 @functools.lru_cache(maxsize=8)
 def _transport(dims):
     """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, b, a·tau, P, cf, mask, gather, back, c): one
