@@ -15,10 +15,8 @@ Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majora
   sigma_s alone) was measured 1.3-1.5x noisier per sample on Mitsuba's heterogeneous
   scenes at equal cost (``benchmarks/mitsuba_scenes.py``).
 * ``transmittance``: residual ratio tracking of a shadow ray across null-BSDF
-  surfaces (their ``eval_null_transmission``) and media changes; in homogeneous
-  media the closed form exp(-tau·l) while T >= SHADOW_T_MIN, delta tracking of the
-  rest, so that the intersection stops at the first sampled collision there
-  (``_homogeneous_cut``); an opaque surface ends it with T = 0.
+  surfaces (their ``eval_null_transmission``) and media changes (closed form
+  exp(-tau·l) in homogeneous media); an opaque surface ends it with T = 0.
 
 In the derivative modes both re-evaluate their weights attached and
 back-propagate them with the replayed remaining radiance (path replay,
@@ -31,7 +29,6 @@ import mitsuba as mi
 from .majorant import MajorantTables, medium_grid, dda_clip, dda_start, dda_majorant, dda_advance
 from .media import MediumLanes, scene_media
 
-SHADOW_T_MIN = 0.05     # below this transmittance a homogeneous shadow segment is delta tracked
 SHADOW_RESIDUAL = 2.0   # shadow rays' tentative-collision rate, in units of the cell's mu - c
 
 
@@ -181,23 +178,6 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode, flight
     return t, scattered, absorbed, beta, L
 
 
-def _homogeneous_cut(tab, sampler, o, d, rem, med, T, active):
-    """(cut, rate, depth) of a shadow segment in a homogeneous medium: exact over the first
-    ``depth`` = ln(max(T)/SHADOW_T_MIN)/rate of its length (while T stays above SHADOW_T_MIN),
-    delta tracking at ``rate`` (the smallest channel of tau) beyond, so that the intersection
-    stops at the tail's first collision ``cut`` = t0 + depth + s, s ~ Exp(rate) (T = 0 there;
-    inf where it lies past the medium's box or the lane is not homogeneous). A survivor's
-    exact exp(-tau·l) is divided by its survival probability exp(-rate·max(l - depth, 0))."""
-    hom = mi.Bool(active) & (med != 0) & dr.gather(mi.Bool, tab.homogeneous, med, active)
-    hom, t0, t1 = dda_clip(tab, med, o, d, rem, hom)
-    rate = dr.gather(mi.Float, tab.low, dr.gather(mi.UInt32, tab.offset, med, hom), hom)
-    hom &= rate > 0
-    depth = dr.maximum(dr.log(dr.max(T) / SHADOW_T_MIN), 0.0) / dr.select(hom, rate, 1.0)
-    s = -dr.log(1 - sampler.next_1d(hom)) / dr.select(hom, rate, 1.0)
-    cut = t0 + depth + s
-    return dr.select(hom & (cut < t1), cut, dr.inf), dr.select(hom, rate, 0.0), depth
-
-
 def _roulette(sampler, T, active):
     """Russian roulette on a small transmittance (pbrt-v4's rule: below 0.05, survive with 1/4)."""
     rr = active & (dr.max(T) < 0.05)
@@ -212,9 +192,9 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
     collisions at rate mu' - c weigh (mu' - tau)/(mu' - c) (Novák et al. 2014), with
     mu' = c + SHADOW_RESIDUAL·(mu - c): weights nearer 1 than at the free flights' tight
     majorant (3-8% less image variance on Mitsuba's heterogeneous scenes for 2-5% more time,
-    measured side by side at SHADOW_RESIDUAL 1, 2, 3); a homogeneous medium is exact down to
-    T = SHADOW_T_MIN and delta tracked below (``_homogeneous_cut``). With ``adj`` (the
-    contribution T multiplies) in backward mode, back-propagates δL·adj·dr/r for every factor r (``adj`` already holds δL)."""
+    measured side by side at SHADOW_RESIDUAL 1, 2, 3); a homogeneous medium is thus exact.
+    With ``adj`` (the contribution T multiplies) in backward mode, back-propagates δL·adj·dr/r
+    for every factor r (``adj`` already holds δL)."""
     is_primal = mode == dr.ADMode.Primal
     tab, lanes = M.tables, M.lanes
     o, d, med, active = mi.Point3f(o), mi.Vector3f(d), mi.UInt32(med), mi.Bool(active)
@@ -223,9 +203,6 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
     while active:
         shadow_ray = mi.Ray3f(o, d)
         shadow_ray.maxt = rem
-        if dr.hint(tab.closed_form, mode="scalar"):
-            cut, rate, depth = _homogeneous_cut(tab, sampler, o, d, rem, med, T, active)
-            shadow_ray.maxt = dr.minimum(rem, cut)
         si = scene.ray_intersect(shadow_ray, active)
         if dr.hint(len(lanes) > 0, mode="scalar"):
             t_end = dr.minimum(si.t, rem)
@@ -233,11 +210,9 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
             if dr.hint(tab.closed_form, mode="scalar"):
                 hom = rt & dr.gather(mi.Bool, tab.homogeneous, med, rt)
                 rt &= ~hom
-                killed = active & (cut < rem) & (si.t >= cut)
-                T[killed] = 0.0
-                with dr.resume_grad(when=not is_primal):    # exp(-tau·l) / P(no tail collision)
+                with dr.resume_grad(when=not is_primal):    # exp(-tau·l)
                     st, _, _ = lanes.properties(med, o + d * t, hom)
-                    T_hom = dr.exp(rate * dr.maximum(t1 - t - depth, 0.0) - st * (t1 - t))
+                    T_hom = dr.exp(-st * (t1 - t))
                     if dr.hint(not is_primal and adj is not None and dr.grad_enabled(T_hom), mode="scalar"):
                         dr.backward(T_hom * dr.detach(dr.select(hom & (T_hom != 0), adj / T_hom, 0.0)))
                     T[hom] = T * dr.detach(T_hom)

@@ -56,7 +56,7 @@ class MultipleMCIntegrator(RBIntegrator):
       the intersection stops at it (volpath's ``ray.maxt``);
     * **next-event estimation** from medium and surface vertices (smooth BSDF lobes) in one
       emitter sample; its shadow ray crosses null surfaces and media with residual ratio
-      tracking (in homogeneous media exact down to T = 0.05, delta tracked below); combined with phase or BSDF sampling by MIS
+      tracking (exact in homogeneous media); combined with phase or BSDF sampling by MIS
       (power heuristic), emitter hits weighted accordingly (full weight after a delta lobe);
     * **Russian roulette** on max(beta)·eta² after ``rr_depth`` vertices.
 
