@@ -237,3 +237,17 @@ def test_gmres_gradient_matches_finite_difference():
     g = float(jax.grad(total)(1.0))
     fd = float((total(1.01) - total(0.99)) / 0.02)
     assert abs(g / fd - 1) < 1e-3
+
+
+def test_auto_hands_over_to_gmres_where_the_probe_underestimates_rho():
+    """A conservative slab, 64 cells of optical depth 0.5 (tau0 32, one lateral cell 1000 thicknesses
+    wide), sun at mu0 0.1, S4: the 4-sweep probe reads rho ~0.9 from below while source iteration
+    converges far slower (at 531faa3's probe, S12 at nz 64 stopped after 200 sweeps, R(μ=1) -4.2%
+    for -1.7%). 'auto' must end converged, at GMRES's answer (tol 1e-4), within max_iter."""
+    m = grid.GridMedium(np.full((64, 1, 1), 0.5, np.float32), 1.0, 0.0, (64000.0, 64000.0, 1.0))
+    sun = [grid.DirectionalLight((np.sqrt(1 - 0.01), 0.0, -0.1), 1.0)]
+    gm = ordinates.solve_ordinates(m, sun, order=4, method="gmres")
+    auto = ordinates.solve_ordinates(m, sun, order=4)
+    assert gm.converged and auto.converged and auto.method.endswith("gmres")
+    ref = np.asarray(gm.scatter)
+    assert np.abs(np.asarray(auto.scatter) - ref).max() < 1e-3 * ref.max()

@@ -52,7 +52,9 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
     source iteration.
   - 'auto' (default): the first 4 source iterations measure rho from the ratios of their changes
     (a power iteration on K, Aitken-extrapolated: ``_probe``; info['spectral_radius']) and are kept;
-    source iteration if rho < ``rho_switch`` (0.9), else GMRES (as solve_zonal does).
+    source iteration if rho < ``rho_switch`` (0.9), else GMRES (as solve_zonal does).  The probe's rho
+    rises towards the true one from below, so source iteration measures its contraction again every
+    16 sweeps and hands over to GMRES above rho_switch (``_source_iteration``).
   ``iterations`` counts sweeps (source iteration) or sweeps + GMRES matvecs (gmres).  Gradients:
   both finish with ``optimistix.fixed_point`` on T (implicit adjoint: the same GMRES, to relative
   residual tol in the 2-norm, on the tangent or transposed system); the forward iterations
@@ -81,6 +83,7 @@ from .quadrature import level_symmetric
 
 METHODS = ("auto", "source_iteration", "gmres")
 PROBE = 4                  # source iterations that estimate the spectral radius for method='auto'
+WATCH = 16                 # method='auto': source iterations between two measurements of the contraction
 
 
 def phase_matrix(phase, dirs, weights, iters=500):
@@ -282,6 +285,26 @@ def _transport(dims):
     return T
 
 
+def _source_iteration(dims, cst, transport, solver, psi, args, adj, left, rho_switch):
+    """Up to ``left`` source iterations by ``optimistix.fixed_point``; returns (psi, sweeps, converged).
+    With ``rho_switch`` (method 'auto') they run in blocks of ``WATCH`` sweeps, each unconverged block
+    followed by two more that measure the contraction ||Δ_k+1|| / ||Δ_k|| (``_probe``); above rho_switch
+    it returns converged=None for GMRES to finish. The probe's rho rises towards the true one from below
+    and can stay under the switch where source iteration cannot converge: 0.895 on a 1x1x64 albedo-1
+    slab (S12 stopped after 200 sweeps, R(μ=1) -4.2% for -1.7%)."""
+    done = 0
+    while True:
+        out = optx.fixed_point(transport, solver, psi, args, max_steps=left - done if rho_switch is None
+                               else min(WATCH, left - done), throw=False, adjoint=adj)
+        psi, done = out.value, done + int(out.stats["num_steps"])
+        if out.result == optx.RESULTS.successful or left - done < 2 + (rho_switch is None) * left:
+            return psi, done, out.result == optx.RESULTS.successful
+        psi, rho = _probe(dims, cst, psi, 2)
+        done += 2
+        if float(rho) >= rho_switch:
+            return psi, done, None
+
+
 @functools.partial(jax.jit, static_argnums=(0, 2))
 def _newton_krylov(dims, args, restart, max_sweeps, psi, tol):
     """Solve psi = T(psi) by Newton steps psi += (I - T')^-1 (T(psi) - psi) with GMRES (each matvec one
@@ -411,16 +434,19 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
         method = "source_iteration" if probe < 2 or (grid.concrete(rho) and float(rho) < rho_switch) else "gmres"
     solver = optx.FixedPointIteration(rtol=tol, atol=tol * 1e-3 * scale)
     adj = optx.ImplicitAdjoint(linear_solver=krylov.Krylov(tol, restart, max_iter))
-    left = max_iter - probe
+    steps = probe
     if method == "source_iteration":
-        out = optx.fixed_point(transport, solver, psi, args, max_steps=left, throw=False, adjoint=adj)
-        psi, steps, ok = out.value, probe + out.stats["num_steps"], out.result == optx.RESULTS.successful
-    else:
-        psi, steps, _ = _newton_krylov(dims, cst, restart, max(left - 1, 0), psi, tol)
+        watch = rho_switch if rho is not None and grid.concrete(psi) else None
+        psi, done, ok = _source_iteration(dims, cst, transport, solver, psi, args, adj, max_iter - probe, watch)
+        steps += done
+        if ok is None:        # 'auto' measured a slower contraction than its probe: GMRES finishes
+            method = "gmres"
+    if method == "gmres":
+        psi, done, _ = _newton_krylov(dims, cst, restart, max(max_iter - steps - 1, 0), psi, tol)
         ok = None
         # one more source iteration: the verified result, and gradients
         psi = optx.fixed_point(transport, solver, psi, args, max_steps=1, throw=False, adjoint=adj).value
-        steps = probe + steps + 1
+        steps = steps + done + 1
     area = np.asarray([sp[1] * sp[2], sp[0] * sp[2], sp[0] * sp[1]])
     flux = jnp.asarray((np.abs(dirs) * area[None, :])[:, list(axes)], jnp.float32)              # [K, 3]
     f = _fields(dims, shape, medium.voxel_volume, psi, args, wj, flux, jnp.asarray(dirs, jnp.float32), sig,
