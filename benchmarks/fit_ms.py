@@ -4,14 +4,15 @@ grid-solver fit with its solve held between rounds, MC + Adam as before, MC + Ad
 with the decorrelated adjoint of ``integrators.mc_adjoint`` and a rate per level, and Mitsuba's
 tutorial. See ``benchmarks.fit``'s docstring for the rows.
 
-Why the extinction fit needs coarse levels: at 32^3 the per-voxel Monte Carlo gradient is almost
-pure noise (8 views 32^2: two independent 4-spp gradients have cosine 0.001 at the flat start,
-0.004 at the truth; 64 spp: 0.03 and 0.01), and Adam, normalising each voxel by its own gradient
-scale, then moves every voxel by about the learning rate in a random direction per step. A coarse
-level pools the gradient of the fine voxels it spans (8^3: 64 of them), and the coarse grids hold
-what the held-out view needs (the truth resampled to 8^3 and back scores 31.8 dB, 16^3 41.0 dB).
-A render's cost is mostly tracing at 4 spp (8 views render + adjoint 1.1 s at 4 spp, 1.7-3.3 s at
-64 spp), so 16 spp costs little more than 4.
+The extinction fit's levers, 290 s each (load 3-8; the first and 36.4 dB from the benchmark): as before (4 spp, the path-replay
+adjoint correlated with the primal, lr 0.1 at every level) 19.0 dB held out; at 16 spp 26.0 dB; with
+the decorrelated adjoint 35.9 dB but volume error 1.65; with a rate per level 36.4-37.6 dB, volume
+error 0.58-0.63. At 32^3 the per-voxel gradient is almost pure noise (8 views 32^2: two independent
+4-spp gradients have cosine 0.001 at the flat start, 0.004 at the truth; 64 spp: 0.03 and 0.01), and
+Adam, normalising each voxel by its own gradient scale, moves every voxel by about the learning rate
+in a random direction per step: hence a tenth of the rate at 32^3. Coarse levels pool the gradient of
+the fine voxels they span and hold what the held-out view needs (the truth resampled to 8^3 and back
+scores 31.8 dB, 16^3 41.0 dB).
 """
 import time
 
