@@ -201,14 +201,17 @@ def test_coarse_to_fine_ends_at_the_full_grid(render_full_grid):
     scene = mi.load_dict(om.scene_for_volume(vol, width=SIZE, height=SIZE, spp=1))
     sensors = two_views(vol)
     key = "volume_box.interior_medium.sigma_t.data"
-    seen = []
-    original = SceneRenderer.set
+    seen, rates = [], []
+    original, make = SceneRenderer.set, F.make_solver
     SceneRenderer.set = lambda self, values: (seen.append(np.shape(values[key])), original(self, values))[1]
+    F.make_solver = lambda optimiser, rate, *a: (rates.append(rate), make(optimiser, rate, *a))[1]
     try:
         r = F.fit(scene, _targets(scene, sensors), sensors, params={"sigma_t": 0.05}, coarse_to_fine=[4],
-                  max_steps=3, optimiser="adam", progress=False, render_full_grid=render_full_grid)
+                  max_steps=3, optimiser="adam", progress=False, render_full_grid=render_full_grid,
+                  learning_rate=[0.2, 0.05])
     finally:
-        SceneRenderer.set = original
+        SceneRenderer.set, F.make_solver = original, make
+    assert rates == [0.2, 0.05]   # one Adam rate per level, the full grid last
     assert [lv[key] for lv in r.levels] == [[4, 4, 4, 1], [8, 8, 8, 1]]
     assert r.values[key].shape == (8, 8, 8, 1)
     # rendered at each level's resolution, or always at the full one (upsampled in JAX)
@@ -273,6 +276,7 @@ def test_bad_options():
     assert "optimiser 'sgd'" in _bad(optimiser="sgd")
     assert "not differentiable" in _bad(model="volpath")
     assert "lm_solver 'lu'" in _bad(optimiser="lm", lm_solver="lu")
+    assert "learning_rate: 2 rates for 1 coarse-to-fine levels" in _bad(optimiser="adam", learning_rate=[0.1, 0.2])
 
 
 # -- the command line -------------------------------------------------------------------------
