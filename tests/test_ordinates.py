@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from optical_models.errors import InputError
-from optical_models.solvers import grid, ordinates
+from optical_models.solvers import grid, ordinates, sweep
 from optical_models.solvers.zonal import solve_zonal
 
 LIGHT = [grid.DirectionalLight((0.3, 0.2, -1.0), 1.0)]
@@ -115,10 +115,10 @@ def test_exponential_closure_is_exact_in_1d():
         # psi(t)·tau/q = x ∫_0^t w(t') e^{-x (t - t')} dt'
         psi = x * np.exp(-x * t) * np.cumsum(w * np.exp(x * t)) / 20000
         out = x * np.mean(w * np.exp(-x * (1 - t)))
-        theta = float(ordinates._theta(jnp.float32(x)))
-        beta = float(ordinates.exponential_closure(jnp.float32(x), jnp.float32(lam)))
+        theta = float(sweep.theta(jnp.float32(x)))
+        beta = float(sweep.exponential_closure(jnp.float32(x), jnp.float32(lam)))
         assert abs(psi.mean() - (theta * out + beta)) < 2e-3 * max(psi.mean(), 1e-3), (x, lam, beta)
-    assert abs(float(ordinates.exponential_closure(jnp.float32(0.7), jnp.float32(0.0)))) < 1e-6
+    assert abs(float(sweep.exponential_closure(jnp.float32(0.7), jnp.float32(0.0)))) < 1e-6
 
 
 def test_hg_zero_equals_isotropic():

@@ -28,18 +28,18 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
   outflows set to 0 (fix-up).  The lights' first-collision source is not constant in a cell: it
   falls as the beam does, e^-(slope_a) per cell along each axis (``grid.first_collision_slopes``, from
   the uncollided fluence of neighbour cells), and its share of the closure gets the 1D-exact term
-  psi_cell = θ psi_out + (1-θ) psi_in + beta·q_1/tau (``exponential_closure``).  Measured (DISORT 1
+  psi_cell = θ psi_out + (1-θ) psi_in + beta·q_1/tau (``sweep.exponential_closure``).  Measured (DISORT 1
   thick slab, tau0 32, mu0 0.1, S8, R(mu=1); benchmarks/grid_slab.py): +26.9% / +10.8% at nz 32 / 64
   with the source uniform in the cell (the top cell's source sits in its top 0.1 optical depth, so its
   light was kept in the slab instead of escaping) -> +1.8% / -2.6%; MCML S8 R -1.4% -> -1.3% (nz 8).
-* Sweep layout (``_wavefronts``): cells are visited in wavefronts f_x + f_y + f_z = s (f_a: the cell's
+* Sweep layout (``sweep.wavefronts``): cells are visited in wavefronts f_x + f_y + f_z = s (f_a: the cell's
   coordinate counted in each direction's upwind order) by ``jax.lax.scan``, all directions at once.  The
   cells of wavefront s lie in a dense [K, nu, nv] plane indexed by their coordinates along the two
   shorter axes (f_w = s - f_u - f_v), so a cell's upwind neighbours along u, v and w sit in the previous
   plane one slot back along u, along v, or in the same slot: the step is elementwise arithmetic and two
   shifts, with no gather or scatter (about 3x as many slots as cells: nu·nv·(nx + ny + nz - 2)).  The
   sources enter the layout by one gather per sweep and psi leaves it by one; tau, 1/θ_a and the
-  first-collision term are laid out once per solve (``sweep_coefficients``).  Vacuum boundaries:
+  first-collision term are laid out once per solve (``sweep.sweep_coefficients``).  Vacuum boundaries:
   no collided radiance enters the grid.
 * The fixed point psi = T(psi), T(psi) = Sweep(C·tau + q1 + a·tau·P psi), solved by
   ``method``:
@@ -78,7 +78,7 @@ import numpy as np
 import optimistix as optx
 
 from optical_models.errors import InputError
-from . import grid, krylov
+from . import grid, krylov, sweep
 from .quadrature import level_symmetric
 
 METHODS = ("auto", "source_iteration", "gmres")
@@ -101,135 +101,6 @@ def _normalised_lobe(phase, dirs, weights, d):
     """p̂_k = p(ω_k·d)/Σ_k w_k p(ω_k·d) for light directions d [R, 3] -> [K, R]."""
     p = grid.phase_eval(phase, jnp.asarray(dirs, jnp.float32) @ d.T)
     return p / jnp.sum(jnp.asarray(weights, jnp.float32)[:, None] * p, 0, keepdims=True)
-
-
-@functools.lru_cache(maxsize=8)
-def _wavefronts(shape, signs):
-    """The sweep layout: cell (f_u, f_v, f_w) of wavefront s = f_u + f_v + f_w in slot [s, f_u, f_v].
-
-    f_a is the cell's coordinate along axis a counted in each direction's upwind order (signs: one sign
-    triple per direction), w the longest axis (fewest empty slots), u, v the others.  Returns
-    gather [W, K, nu·nv] (into [K·(N+1)]: direction k's cells, N its zero slot), back [K, N] (into
-    [W·K·nu·nv]: where each cell's value lands), mask [W, 4, nu, nv] (1 on the slots that hold a cell;
-    and on those whose downwind face along u, v, w is on the grid's boundary), the axes (u, v, w) and
-    their sizes (nu, nv, nw)."""
-    nz, ny, nx = shape
-    n, size = nx * ny * nz, (nx, ny, nz)
-    w = int(np.argmax(size))
-    u, v = (a for a in range(3) if a != w)
-    nu, nv, nw = size[u], size[v], size[w]
-    iz, iy, ix = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
-    pos = [ix.ravel(), iy.ravel(), iz.ravel()]
-    nslot, K = (nx + ny + nz - 2) * nu * nv, len(signs)
-    octants = sorted(set(signs))
-    cells, slots = np.empty((len(octants), nslot), np.int32), np.empty((len(octants), n), np.int32)
-    for o, sg in enumerate(octants):
-        f = [p if s > 0 else size[a] - 1 - p for a, (p, s) in enumerate(zip(pos, sg))]
-        slots[o] = ((f[0] + f[1] + f[2]) * nu + f[u]) * nv + f[v]
-        cells[o] = n
-        cells[o, slots[o]] = np.arange(n)
-    o = np.asarray([octants.index(t) for t in signs])
-    k = np.arange(K, dtype=np.int32)
-    gather = cells.reshape(len(octants), -1, nu * nv)[o].transpose(1, 0, 2) + (k * (n + 1))[None, :, None]
-    back = (slots[o] // (nu * nv) * K + k[:, None]) * nu * nv + slots[o] % (nu * nv)
-    s, i, j = np.meshgrid(np.arange(nx + ny + nz - 2), np.arange(nu), np.arange(nv), indexing="ij")
-    fw = s - i - j
-    valid = (fw >= 0) & (fw < nw)
-    mask = np.stack([valid, valid & (i == nu - 1), valid & (j == nv - 1), valid & (fw == nw - 1)], 1)
-    return gather, back, mask.astype(np.float32), (u, v, w), (nu, nv, nw)
-
-
-def _theta(x):
-    """Weight of the outflow in the cell average, (1 - phi1(x))/(1 - e^-x), 1/2 at 0, -> 1."""
-    small = x < 1e-3
-    xs = jnp.where(small, 1.0, x)
-    return jnp.where(small, 0.5 + x / 12.0, (1.0 - grid.phi1(xs)) / -jnp.expm1(-xs))
-
-
-def _exprel(z):
-    """(e^z - 1)/z, 1 at 0."""
-    small = jnp.abs(z) < 1e-3
-    zs = jnp.where(small, 1.0, z)
-    return jnp.where(small, 1.0 + z / 2.0, jnp.expm1(zs) / zs)
-
-
-def exponential_closure(x, lam):
-    """beta of the cell closure psi_cell = θ·psi_out + (1-θ)·psi_in + beta·q/tau for a source
-    q·e^(lam·u)/exprel(lam) across the cell (u = 0 upwind .. 1 downwind; cell average q), x = tau·Δ/|Ω_a|
-    the cell's optical thickness along the ordinate. Exact in 1D: with no inflow psi_out = x·R·q/tau
-    and psi_cell = (1 - R)·q/tau, R = (e^lam - e^-x)/((lam + x)·exprel(lam)), so beta = 1 - R - θ·x·R
-    (0 for a uniform source, lam = 0)."""
-    s = lam + x
-    small = jnp.abs(s) < 1e-3
-    ss = jnp.where(small, 1.0, s)
-    ratio = jnp.where(small, jnp.exp(-x) * (1.0 + s / 2.0), (jnp.exp(lam) - jnp.exp(-x)) / ss)
-    R = ratio / _exprel(lam)
-    return 1.0 - R - _theta(x) * x * R
-
-
-def _to_layout(a, gather, dims, pad=0.0):
-    """a [K, N, C] (per direction and cell) -> [W, K, nu, nv, C] in the sweep layout (``_wavefronts``),
-    empty slots = pad."""
-    K, n, nc = a.shape
-    a = jnp.concatenate([a, jnp.full((K, 1, nc), pad, a.dtype)], 1)
-    return a.reshape(K * (n + 1), nc)[gather].reshape(gather.shape[:2] + dims[:2] + (nc,))
-
-
-def sweep_coefficients(sig, qf, slope, c, sign, gather, axes, dims):
-    """What a sweep needs besides its source, per direction and cell, in the sweep layout (``_wavefronts``):
-    cf = (tau, 1/θ_u, 1/θ_v, 1/θ_w) and b = (beta_a·qf/tau for a = u, v, w), each [W, K, nu, nv, C]
-    (``exponential_closure``: the lights' first-collision source qf [K, N, C], falling as e^(-slope_a)
-    per cell, slope [3, N, C]); c [K, 3] = |Ω_a|/Δ_a and sign [K, 3] of Ω (numpy), axis order (u, v, w).
-    θ and beta depend on a direction only through (c_a, sign_a), a few distinct pairs per axis: each is
-    evaluated once."""
-    keys = []
-    for a in axes:
-        pairs, which = np.unique(np.stack([c[:, a], sign[:, a]], 1), axis=0, return_inverse=True)
-        keys.append((a, tuple(map(tuple, pairs.tolist())), tuple(which.ravel().tolist())))
-    return _coefficients(tuple(keys), dims, sig, qf, slope, gather)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _coefficients(keys, dims, sig, qf, slope, gather):
-    pos = sig > 0
-    rf = jnp.where(pos, qf / jnp.where(pos, sig, 1.0), 0.0)           # [K, N, C]
-    r, b = [], []
-    for a, pairs, which in keys:
-        pairs, which = np.asarray(pairs, np.float32), np.asarray(which)
-        x = sig[None] / pairs[:, 0, None, None]                        # [U, N, C]
-        lam = jnp.clip(-pairs[:, 1, None, None] * slope[a][None], -30.0, 30.0)
-        r.append((1.0 / _theta(x))[which])
-        b.append(exponential_closure(x, lam)[which] * rf)
-    cf = [_to_layout(jnp.broadcast_to(sig, qf.shape), gather, dims)]   # empty slots: tau 0, θ 1/2 (never read)
-    return tuple(cf + [_to_layout(v, gather, dims, 2.0) for v in r]), tuple(_to_layout(v, gather, dims) for v in b)
-
-
-@functools.partial(jax.jit, static_argnums=(0,), static_argnames=("faces",))
-def _sweep(dims, q, b, cf, mask, gather, back, c, faces=False):
-    """All directions, one wavefront per step: q [K, N, C] source, (b, cf) from ``sweep_coefficients``,
-    mask [W, 4, nu, nv] (``_wavefronts``), c [K, 3] = |Ω_a|/Δ_a in axis order (u, v, w).  Returns
-    psi [K, N, C] and, with ``faces``, the outflow through the grid's downwind faces per axis (u, v, w)
-    and direction, [3, K, C]."""
-    K, n, nc = q.shape
-    qs = _to_layout(q, gather, dims)                                          # [W, K, nu, nv, C]
-    cc = [c[:, a, None, None, None] for a in range(3)]
-
-    def step(carry, xs):
-        inflow, esc = carry[:3], carry[3]                   # the upwind faces' radiance, shifted into place
-        qw, cw, bw, mw = xs
-        ca = [cc[a] * cw[1 + a] for a in range(3)]
-        val = (qw + sum(ca[a] * (inflow[a] + bw[a]) for a in range(3))) / (cw[0] + sum(ca))
-        m = mw[:, None, :, :, None]
-        out = [m[0] * jnp.maximum(cw[1 + a] * (val - bw[a]) - (cw[1 + a] - 1.0) * inflow[a], 0.0) for a in range(3)]
-        if faces:
-            esc = esc + jnp.stack([jnp.sum(m[1 + a] * out[a], (1, 2)) for a in range(3)])
-        return (jnp.pad(out[0][:, :-1], ((0, 0), (1, 0), (0, 0), (0, 0))),
-                jnp.pad(out[1][:, :, :-1], ((0, 0), (0, 0), (1, 0), (0, 0))), out[2], esc), val
-
-    zero = jnp.zeros((K,) + dims[:2] + (nc,), q.dtype)
-    (_, _, _, esc), ys = jax.lax.scan(step, (zero, zero, zero, jnp.zeros((3, K, nc), q.dtype)), (qs, cf, b, mask))
-    psi = ys.reshape(-1, nc)[back]
-    return (psi, esc) if faces else psi
 
 
 def _transmittances(medium, dirs):
@@ -278,10 +149,10 @@ def _probe(dims, args, psi, steps):
 @functools.lru_cache(maxsize=8)
 def _transport(dims):
     """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, b, a·tau, P, cf, mask, gather, back, c): one
-    source iteration (b, cf: ``sweep_coefficients``; mask, gather, back: ``_wavefronts``)."""
+    source iteration (b, cf: ``sweep.sweep_coefficients``; mask, gather, back: ``sweep.wavefronts``)."""
     def T(psi, args):
         q0, b, scat, P, cf = args[:5]
-        return _sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:])
+        return sweep.sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:])
     return T
 
 
@@ -350,7 +221,7 @@ def _sources(order, phase, shape, scat, emission, components, fluence, q1_sky):
 def _fields(dims, shape, V, psi, args, wj, flux, dirs, sig, phi_d, phi_sky, emission):
     """One more sweep of psi (its relative residual and the escaping power) and the solution's fields."""
     q0, b, scat, P, cf = args[:5]
-    nxt, faces = _sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:], faces=True)
+    nxt, faces = sweep.sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:], faces=True)
     fluence_c = jnp.einsum("k,knc->nc", wj, psi)
     return {"residual": jnp.max(jnp.abs(nxt - psi)) / jnp.maximum(jnp.max(jnp.abs(nxt)), 1e-30),
             "escape": jnp.einsum("k,ka,akc->c", wj, flux, faces),
@@ -414,18 +285,18 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     P = jnp.asarray(phase_matrix(phase, dirs, wts) * wts[None, :], jnp.float32)    # [K, K] incl. w_l
 
     signs = tuple(tuple(int(v) for v in np.sign(dk)) for dk in dirs)
-    gather, back, mask, axes, dims = _wavefronts(shape, signs)
+    gather, back, mask, axes, dims = sweep.wavefronts(shape, signs)
     gather, back, mask = jnp.asarray(gather), jnp.asarray(back), jnp.asarray(mask)
     sp = np.asarray(medium.spacing)
     c = np.abs(dirs) / sp[None, :]
-    cf, b = sweep_coefficients(sig, qf, slope, c, np.sign(dirs), gather, axes, dims)
+    cf, b = sweep.sweep_coefficients(sig, qf, slope, c, np.sign(dirs), gather, axes, dims)
     cu = jnp.asarray(c[:, list(axes)], jnp.float32)                                  # [K, 3] in (u, v, w)
 
     transport = _transport(dims)
     args = (q0, b, scat, P, cf, mask, gather, back, cu)
     # forward solve on constants; the implicit adjoint of the last fixed-point step carries gradients
     cst = tuple(jax.lax.stop_gradient(v) for v in args)
-    psi = _sweep(dims, cst[0], cst[1], *cst[4:])
+    psi = sweep.sweep(dims, cst[0], cst[1], *cst[4:])
     scale = jnp.max(jnp.abs(psi)) + 1e-30
     rho, probe = None, 0
     if method == "auto":       # the first source iterations measure rho (< 2 of them: source iteration)

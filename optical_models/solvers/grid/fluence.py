@@ -134,7 +134,7 @@ def first_collision_slopes(phi, shape):
     [3 (x, y, z), N, C] (central differences of ln phi between neighbour cells, one-sided at the grid's
     faces; exact for the exponential of a beam, e^-tau_a per cell of optical depth tau_a along its
     path): the profile of the first-collision source inside each cell, closed by
-    ``ordinates.exponential_closure`` (S_N) and moved to its centroid by ``harmonics.source_displacement`` (P_N)."""
+    ``sweep.exponential_closure`` (S_N) and moved to its centroid by ``harmonics.source_displacement`` (P_N)."""
     nc = phi.shape[-1]
     lp = jnp.log(jnp.maximum(phi, jnp.maximum(1e-30 * jnp.max(phi), 1e-37)))
     out = [-jnp.gradient(lp, axis=ax) if shape[ax] > 1 else jnp.zeros_like(lp) for ax in (2, 1, 0)]
