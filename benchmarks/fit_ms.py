@@ -29,6 +29,8 @@ GRID_PARAMS = {"order": 4, "resolution": 16, "gather": "trilinear"}  # determini
 GRID_LEVELS = (8, 16)  # L-BFGS rounds at these resolutions first, then at 32^3 (the march's cost ~ resolution)
 TAU_CAP = 4 * SMOKE_TAU  # a prior bound on the grid fit's extinction (opaque voxels are unconstrained)
 ROUND_STEPS = 25   # L-BFGS steps between re-solves (each round recompiles the solver step)
+GRID_EXACT = (8,)  # levels fit with the exact model (re-solved per step, gradient through the solve): the held
+                   # solve's first 8^3 round from the flat start ends at volume error 3.7, the exact one at 0.68
 GRID_SPP = 1       # the grid model's spp (fixed seed: a deterministic loss)
 TV_WEIGHT = 1e-5   # chosen by benchmarks/fit_views.py for this smoke at 8 orbit views (EA model, same held-out direction)
 TOTAL_S = 300      # each fit of the multiple-scattering problem (the issue's 5 minutes)
@@ -91,13 +93,27 @@ class HeldSolve:
     attenuation, S_1 and the local a·tau of S_ms = a·tau·L_ms: L-BFGS then costs
     dvr_single_scatter's renders, and re-solving between rounds is the fixed-source iteration of
     cloud tomography (Levis et al. 2015), whose fixed point is the exact model's fit.
+    ``release`` restores the exact model (re-solve on every parameter change, the implicit adjoint
+    through the solve): ~6 s per L-BFGS step at 8^3 (load ~1-2) against ~1 s held, but from the flat
+    start the held gradient, ignoring how L_ms grows with tau, leads the first round astray.
     (Instance attributes only: ``grid_solvers`` has no public switch for this.)
     """
 
     def __init__(self, integrator):
         self.integrator, self._solve, self.held, self.solves = integrator, integrator.solve_scene, False, 0
+        self._attached = integrator.attached_radiance
         integrator.solve_scene = self._solve_scene
-        integrator.attached_radiance = lambda scene: None
+        integrator.marcher = self._marcher
+
+    def _marcher(self, scene):
+        import drjit as dr
+        dr.detail.new_scope(dr.JitBackend.LLVM)   # (a render callback thread reading the main thread's arrays)
+        return type(self.integrator).marcher(self.integrator, scene)
+
+    def release(self):
+        """The exact model: re-solve at every new parameter value, gradients through the solve."""
+        self.held = False
+        self.integrator.attached_radiance = self._attached
 
     def _solve_scene(self, scene):
         if self.held:
@@ -110,6 +126,7 @@ class HeldSolve:
         self._solve(scene)
         self.solves += 1
         self.held = True
+        self.integrator.attached_radiance = lambda scene: None
 
 
 def set_sigma_t(mi, scene, grid):
@@ -120,9 +137,11 @@ def set_sigma_t(mi, scene, grid):
     params.update()
 
 
-def grid_fit(P, start, budget):
-    """L-BFGS on the grid solver's model from ``start``, in rounds of ROUND_STEPS between re-solves;
-    also returns each round's resolution, steps, loss and time."""
+def grid_fit(P, start, budget, exact=()):
+    """L-BFGS on the grid solver's model from ``start``, in rounds of ROUND_STEPS between re-solves
+    (at the resolutions in ``exact``: the exact model, re-solved at every step with the gradient
+    through the solve); also returns each round's resolution, steps, loss and time."""
+    import drjit as dr
     from optical_models.fitting import fit as F
     om, mi, vol = P.om, P.mi, P.vol
     grid = np.minimum(start, TAU_CAP)
@@ -136,7 +155,10 @@ def grid_fit(P, start, budget):
         shape = tuple(max(2, int(round(n * s / vol.data.shape[0]))) for s in vol.data.shape)
         grid = np.maximum(F.resample(grid[..., None], shape + (1,))[..., 0], 0)
         set_sigma_t(mi, scene, grid)
-        held.resolve(scene)
+        held.resolve(scene)    # (also in exact rounds: a first solve in the main thread, not the fit's callback)
+        if n in exact:
+            held.release()
+            dr.detail.new_scope(dr.JitBackend.LLVM)   # the fit's render callback thread reads this thread's arrays
         left = budget - (time.perf_counter() - t0)
         r = F.fit(scene, list(P.targets), P.sensors, params={"sigma_t": grid}, model=integrator,
                   optimiser="lbfgs", max_steps=ROUND_STEPS, spp=GRID_SPP, time_budget_s=max(left, 1),
@@ -144,11 +166,25 @@ def grid_fit(P, start, budget):
         # opaque voxels have no gradient: L-BFGS may push them anywhere; the solve needs finite ones
         grid = np.minimum(r.values[next(iter(r.values))][..., 0], TAU_CAP)
         steps += r.timings["steps"]
-        rounds.append({"resolution": list(shape), "steps": r.timings["steps"], "loss": r.final_loss,
-                       "train_psnr_db": r.train_psnr, "t_s": time.perf_counter() - t0})
+        rounds.append({"resolution": list(shape), "exact": n in exact, "steps": r.timings["steps"], "loss": r.final_loss,
+                       "train_psnr_db": r.train_psnr,
+                       "rel_volume_error": rel_err(F.resample(grid[..., None], vol.data.shape + (1,))[..., 0], vol.data),
+                       "t_s": time.perf_counter() - t0})
         print("grid fit round", rounds[-1], flush=True)
     grid = np.maximum(F.resample(grid[..., None], vol.data.shape + (1,))[..., 0], 0)
     return grid, time.perf_counter() - t0, rounds, steps, held.solves
+
+
+def grid_row(P, problem, start):
+    """The grid solver's row: ``grid_fit`` from ``start`` in TOTAL_S, exact at GRID_EXACT, held after."""
+    grid, gwall, rounds, steps, solves = grid_fit(P, start, TOTAL_S, exact=GRID_EXACT)
+    return P.row(problem, "%s S%d" % (GRID_MODEL, GRID_PARAMS["order"]),
+                 "optimistix lbfgs from the flat start, in rounds of %d steps: %s exact (the %d^3 S4 solve re-solved "
+                 "per step, gradient through it), then the solve held between rounds (%d solves), %s then 32^3, "
+                 "%d spp, TV %g" % (ROUND_STEPS, "-".join("%d^3" % n for n in GRID_EXACT), GRID_PARAMS["resolution"],
+                                    solves, "-".join("%d^3" % n for n in GRID_LEVELS), GRID_SPP, TV_WEIGHT),
+                 grid, P.albedo, gwall, P.vol.data, steps=steps, rounds=rounds,
+                 held_out_psnr_own_model_db=grid_own_score(P, grid), target_s=P.target_s)
 
 
 def grid_own_score(P, grid):
@@ -202,14 +238,7 @@ def multiple_scattering(om, mi, dr, vol):
     problem = "smoke extinction 32^3 under multiple scattering (albedo %g, sun + sky), %d views %dx%d" % (
         ALBEDO_MS, VIEWS, SIZE, SIZE)
     flat = np.full(vol.data.shape, 0.1 * SMOKE_TAU, np.float32)
-    grid, gwall, rounds, steps, solves = grid_fit(P, flat, TOTAL_S)
-    rows = [P.row(problem, "%s S%d" % (GRID_MODEL, GRID_PARAMS["order"]),
-                  "optimistix lbfgs from the flat start, in rounds of %d steps with the %d^3 S4 solve held between "
-                  "rounds (%d solves), %s then 32^3, %d spp, TV %g" % (
-                      ROUND_STEPS, GRID_PARAMS["resolution"], solves, "-".join("%d^3" % n for n in GRID_LEVELS),
-                      GRID_SPP, TV_WEIGHT),
-                  grid, P.albedo, gwall, vol.data, steps=steps, rounds=rounds,
-                  held_out_psnr_own_model_db=grid_own_score(P, grid), target_s=P.target_s)]
+    rows = [grid_row(P, problem, flat)]
     cold, cwall, r = mc_cold(P, TOTAL_S)
     rows.append(P.row(problem, "dvr_multiple_mc (as before)", "optimistix adam, lr %g, 4 spp, flat start, "
                       "coarse-to-fine 8-16-32" % MC_LR, cold, P.albedo, cwall, vol.data, fit=r))
