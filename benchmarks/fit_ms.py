@@ -1,6 +1,6 @@
 """The Monte Carlo problems of ``benchmarks.fit`` (``--problems multiple albedo``): the smoke under
 multiple scattering, targets by dvr_multiple_mc; the held-out score and its noise ceiling, the
-grid-solver fit with its solve held between rounds, MC + Adam as before, MC + Adam coarse to fine
+grid-solver fit (the exact model at 8^3 and 16^3, then its solve held between rounds), MC + Adam as before, MC + Adam coarse to fine
 with the decorrelated adjoint of ``integrators.mc_adjoint`` and a rate per level, and Mitsuba's
 tutorial. See ``benchmarks.fit``'s docstring for the rows.
 
@@ -29,8 +29,9 @@ GRID_PARAMS = {"order": 4, "resolution": 16, "gather": "trilinear"}  # determini
 GRID_LEVELS = (8, 16)  # L-BFGS rounds at these resolutions first, then at 32^3 (the march's cost ~ resolution)
 TAU_CAP = 4 * SMOKE_TAU  # a prior bound on the grid fit's extinction (opaque voxels are unconstrained)
 ROUND_STEPS = 25   # L-BFGS steps between re-solves (each round recompiles the solver step)
-GRID_EXACT = (8,)  # levels fit with the exact model (re-solved per step, gradient through the solve): the held
-                   # solve's first 8^3 round from the flat start ends at volume error 3.7, the exact one at 0.68
+GRID_EXACT = (8, 16)  # levels fit with the exact model (re-solved per step, gradient through the solve): the held
+                     # solve's first 8^3 round from the flat start ends at volume error 3.7, the exact one at 0.67;
+                     # exact at 8^3 only, then held: 34.0 dB (volume error 0.82); at 8^3 and 16^3: 36.0 dB (0.75)
 GRID_SPP = 1       # the grid model's spp (fixed seed: a deterministic loss)
 TV_WEIGHT = 1e-5   # chosen by benchmarks/fit_views.py for this smoke at 8 orbit views (EA model, same held-out direction)
 TOTAL_S = 300      # each fit of the multiple-scattering problem (the issue's 5 minutes)
