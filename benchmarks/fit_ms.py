@@ -108,7 +108,8 @@ class HeldSolve:
 
     def _marcher(self, scene):
         import drjit as dr
-        dr.detail.new_scope(dr.JitBackend.LLVM)   # (a render callback thread reading the main thread's arrays)
+        import mitsuba as mi
+        dr.detail.new_scope(dr.backend_v(mi.Float))   # (a render callback thread reading the main thread's arrays)
         return type(self.integrator).marcher(self.integrator, scene)
 
     def release(self):
@@ -159,7 +160,7 @@ def grid_fit(P, start, budget, exact=()):
         held.resolve(scene)    # (also in exact rounds: a first solve in the main thread, not the fit's callback)
         if n in exact:
             held.release()
-            dr.detail.new_scope(dr.JitBackend.LLVM)   # the fit's render callback thread reads this thread's arrays
+            dr.detail.new_scope(dr.backend_v(mi.Float))   # the fit's render callback thread reads this thread's arrays
         left = budget - (time.perf_counter() - t0)
         r = F.fit(scene, list(P.targets), P.sensors, params={"sigma_t": grid}, model=integrator,
                   optimiser="lbfgs", max_steps=ROUND_STEPS, spp=GRID_SPP, time_budget_s=max(left, 1),
