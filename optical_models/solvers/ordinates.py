@@ -165,11 +165,12 @@ def _source_iteration(dims, cst, transport, solver, psi, args, adj, left, rho_sw
     slab (S12 stopped after 200 sweeps, R(μ=1) -4.2% for -1.7%)."""
     done = 0
     while True:
-        out = optx.fixed_point(transport, solver, psi, args, max_steps=left - done if rho_switch is None
-                               else min(WATCH, left - done), throw=False, adjoint=adj)
+        block = left - done if rho_switch is None else min(WATCH, left - done)
+        out = optx.fixed_point(transport, solver, psi, args, max_steps=block, throw=False, adjoint=adj)
         psi, done = out.value, done + int(out.stats["num_steps"])
-        if out.result == optx.RESULTS.successful or left - done < 2 + (rho_switch is None) * left:
-            return psi, done, out.result == optx.RESULTS.successful
+        converged = out.result == optx.RESULTS.successful
+        if converged or rho_switch is None or left - done < 2:
+            return psi, done, converged
         psi, rho = _probe(dims, cst, psi, 2)
         done += 2
         if float(rho) >= rho_switch:
