@@ -68,8 +68,9 @@ from .params import read_choice, read_number, register_integrator
 
 
 def _state(scene):
-    """Identity of the current parameter values of the scene's media and emitters."""
-    return _media.parameter_state(_media.scene_media(scene) + list(scene.emitters()))
+    """Identity of the scene and of the current parameter values of its media and emitters
+    (``media.ParameterState``: JIT indices, no kernel or read-back while they are unchanged)."""
+    return id(scene), _media.parameter_state(_media.scene_media(scene) + list(scene.emitters()))
 
 
 def fill_from_neighbours(values, valid):
@@ -187,11 +188,20 @@ class GridSolverIntegrator(SingleScatter):
         nsh = (self._sh_order + 1) ** 2        # channel-major moments, light-major peaks (source_moments)
         return jnp.concatenate([jnp.tile(out[..., :nsh], nc), jnp.repeat(out[..., nsh:], nc, axis=-1)], -1)
 
+    def _solved(self, scene):
+        """Whether the cached solve is of this scene's current parameter values; if so, the state
+        taken now replaces the cached one (the same values, perhaps under new JIT indices: the next
+        check then compares indices only)."""
+        state = _state(scene)
+        if self._state is None or self._state != state:
+            return False
+        self._state = state
+        return True
+
     def solve_scene(self, scene):
         """The multiply scattered radiance L_ms of the scene's (single) medium as a [z, y, x, C]
         tensor and the medium's bbox; solved once per scene state."""
-        state = (id(scene), _state(scene))
-        if self._state == state:
+        if self._solved(scene):
             return self.radiance, self._geometry[2]
         import jax.numpy as jnp
         medium = self._medium(scene)
@@ -213,7 +223,8 @@ class GridSolverIntegrator(SingleScatter):
         self._texture_channels = 1 if self._grey else nc
         texture = np.concatenate([self._full[..., :nsh], self._full[..., nsh * nc::nc]], -1) if self._grey \
             else self._full
-        self.radiance, self._state = mi.TensorXf(texture), state
+        # the state after the solve, which may have evaluated a literal parameter in place (HG's g)
+        self.radiance, self._state = mi.TensorXf(texture), _state(scene)
         self._cache = (None, None)              # a march built on an older L_ms is stale
         if self.export:
             self._export(self.export)
@@ -278,7 +289,7 @@ class GridSolverIntegrator(SingleScatter):
                                                                    self._peaks, self.stochastic))
 
     def marcher(self, scene):
-        if self._cache[0] is scene and self._state != (id(scene), _state(scene)):
+        if self._cache[0] is scene and not self._solved(scene):
             self._cache = (None, None)   # parameters changed: re-solve
         return super().marcher(scene)
 

@@ -57,18 +57,41 @@ def segment(medium, ray, mint, maxt, active=True):
 
 
 def parameter_state(objects):
-    """Identity of the current parameter values of Mitsuba objects (JIT indices change on update):
-    equal states mean nothing derived from those parameters needs rebuilding. Small arrays are
-    compared by value (a scalar such as HG's g is a fresh JIT literal on every traverse)."""
-    out = []
-    for obj in objects:
-        for k, v in mi.traverse(obj).items():
-            a = getattr(v, "array", v)
-            if dr.is_array_v(a) and dr.width(a) <= 16:
-                out.append((k, tuple(np.array(dr.detach(a)).ravel().tolist())))
-            else:
-                out.append((k, getattr(a, "index", None) or repr(v)))
-    return tuple(out)
+    """Identity of the current parameter values of Mitsuba objects (``ParameterState``): equal states
+    mean nothing derived from those parameters needs rebuilding. Taking it runs no kernel."""
+    return ParameterState([(k, v) for obj in objects for k, v in mi.traverse(obj).items()])
+
+
+class ParameterState:
+    """The ``mi.traverse`` leaves of some objects by identity: a Dr.Jit value by the JIT indices of its
+    variables (``dr.detail.collect_indices``, the AD part dropped: enabling gradients changes nothing),
+    any other value (a float, a bool, a scalar array) by its repr. Replacing a value (``params[k] = v;
+    params.update()``, an optimizer's step, a literal evaluated in place) gives it new indices. A state
+    holds a detached copy of each Dr.Jit value, so those indices are not reused while it lives and a
+    scatter into a parameter copies it (Dr.Jit's copy-on-write) instead of writing in place. Comparing
+    states reads nothing back where the indices agree; where those of a small value (<= 16 entries:
+    a scalar, a colour) differ, the two values are read back and compared (the old one holds a literal
+    since evaluated in place, or the same value was set again)."""
+
+    def __init__(self, leaves):
+        self.leaves = {}
+        for k, v in leaves:
+            ids = dr.detail.collect_indices(v)
+            self.leaves[k] = (tuple(i & 0xFFFFFFFF for i in ids), dr.detach(v)) if ids else (repr(v), None)
+
+    def __eq__(self, other):
+        if not isinstance(other, ParameterState) or self.leaves.keys() != other.leaves.keys():
+            return False
+        return all(a == b or _same_small(x, y) for (a, x), (b, y) in
+                   ((self.leaves[k], other.leaves[k]) for k in self.leaves))
+
+
+def _same_small(x, y):
+    """Whether two Dr.Jit arrays of at most 16 entries hold the same values (False for anything else)."""
+    if not (dr.is_array_v(x) and type(x) is type(y)
+            and dr.width(getattr(x, "array", x)) == dr.width(getattr(y, "array", y)) <= 16):
+        return False
+    return bool(np.array_equal(np.array(x), np.array(y)))
 
 
 def medium_bbox(scene, medium):

@@ -76,6 +76,55 @@ def test_solution_cached_until_parameters_change(scene_and_reference):
     params.update()
 
 
+def grid_cube(sigma_t, albedo=0.9):
+    volume = {"type": "gridvolume", "data": mi.TensorXf(sigma_t), "to_world": T().translate(-1).scale(2)}
+    return cube(size=8, medium={"type": "dvr", "sigma_t": volume, "albedo": albedo})
+
+
+def test_every_changed_parameter_re_solves():
+    """Changes by mi.traverse + update, as fits and users make them, re-solve; enabling gradients and
+    writing the same albedo again do not. Against exact answers: doubling the sun's irradiance doubles
+    the image (the model is linear in the light; missed, S_ms would not double); a new albedo or grid
+    renders as a fresh integrator on a scene loaded with it (missed: the old S_ms). Three grid writes
+    between renders (a fit's line search), three times: without the state's held copies of the
+    parameters a freed JIT index came back by the third write and the change was missed (measured:
+    the third cycle)."""
+    import drjit as dr
+    rng = np.random.default_rng(5)
+    grids = [rng.uniform(0.5, 3.0, (4, 4, 4, 1)).astype(np.float32) for _ in range(4)]
+    scene, zonal = grid_cube(grids[0]), mi.load_dict({"type": "dvr_zonal", "resolution": 4})
+    params = mi.traverse(scene)
+
+    def render(s, integrator=zonal):
+        return np.array(mi.render(s, integrator=integrator, spp=1, seed=1))
+
+    def fresh(s):
+        return render(s, mi.load_dict({"type": "dvr_zonal", "resolution": 4}))
+    before, first = render(scene), zonal.solution
+    assert before.mean() > 0.01
+    dr.enable_grad(params["box.interior_medium.albedo"])
+    params["box.interior_medium.albedo"] = mi.Color3f(0.9)                   # the same value again
+    params.update()
+    dr.disable_grad(params["box.interior_medium.albedo"])
+    assert rel_err(render(scene), before) < 1e-6 and zonal.solution is first
+
+    params["sun.irradiance.value"] = mi.Float(4.0)                           # was 2
+    params.update()
+    np.testing.assert_allclose(render(scene), 2 * before, rtol=1e-4, atol=1e-6)
+    params["sun.irradiance.value"] = mi.Float(2.0)
+    params["box.interior_medium.albedo"] = mi.Color3f(0.6)
+    params.update()
+    assert rel_err(render(scene), fresh(grid_cube(grids[0], 0.6))) < 1e-4
+    for cycle in range(3):
+        previous = zonal.solution
+        for g in grids[1:] if cycle % 2 else grids[:0:-1]:
+            params["box.interior_medium.sigma_t.data"] = mi.TensorXf(g)
+            params.update()
+        render(scene)
+        assert zonal.solution is not previous, cycle
+    assert rel_err(render(scene), fresh(grid_cube(grids[1], 0.6))) < 1e-4
+
+
 def test_unsupported_emitter_is_a_clear_error():
     scene = mi.load_dict({"type": "scene", "sensor": {"type": "perspective", "film": {
         "type": "hdrfilm", "width": 4, "height": 4}},
@@ -97,7 +146,8 @@ def test_mitsuba_homogeneous_medium():
 
 
 def test_solution_cached_with_an_hg_phase():
-    """HG's g is a fresh JIT literal on every traverse: the cache must compare it by value."""
+    """HG's g is a literal that the solve's own read evaluates in place (a new JIT index, the same
+    value): the cache compares it by value and does not re-solve."""
     scene = cube(medium={"type": "dvr", "sigma_t": 2.0, "albedo": 0.9, "phase": {"type": "hg", "g": 0.5}},
                  size=8)
     integ = mi.load_dict({"type": "dvr_discrete_ordinates", "resolution": 4, "order": 2})
