@@ -56,6 +56,14 @@ The riemann adjoint treats steps with 1 - tau·h < 1e-3 as opaque (zero
 derivative through T) so that round-off in L_after is not amplified.
 Gradients flow to the medium's parameters, not to emitters or geometry.
 
+Probe (the primal march only): ``march(..., probe=...)`` reads the medium through
+``probe.properties(p, active)`` (the same values as ``properties``, with what the probe keeps of the
+lookup), carries the probe's own loop state beside (Tr, L) and hands it every step once the step's
+contribution is added: the step length, the lookup at its sample point, Tr in front of the step and
+L so far (``probe.step``); the ``linear`` rule also shows it the segment start (``probe.start``).
+The march then returns the probe's final state too. ``optical_models.fitting.tf_jacobian`` is one:
+the dense Jacobian of a transfer function's control values in the same pass as I.
+
 Sources are callables ``g = source(ctx, p, wi, sigma_t, albedo, emission,
 medium, active)`` (Spectrum; wi = -ray direction; ``medium`` is the medium
 object, or a ``MediumPtr`` when the scene has several). A source with an
@@ -205,6 +213,12 @@ class Marcher:
         """(sigma_t, albedo, emission) of each lane's medium at p."""
         return self.lanes.properties(idx, p, active)
 
+    def lookup(self, probe, idx, p, active):
+        """(sigma_t, albedo, emission, what the probe keeps of the lookup: None without one)."""
+        if probe is None:
+            return tuple(self.properties(idx, p, active)) + (None,)
+        return probe.properties(p, mi.Bool(active) & (idx > 0))
+
     def segment(self, idx, o, d, mint, maxt, active):
         """Clip [mint, maxt] to the bbox of each lane's medium: (valid, t0, t1)."""
         ray = mi.Ray3f(o, d)
@@ -230,12 +244,13 @@ class Marcher:
         return source(ctx, p, wi, sigma_t, albedo, emission, self.medium_arg(idx), active)
 
     # ---------------------------------------------------------------- march
-    def march(self, mode, sampler, o, d, maxt, idx, active, delta_L=None, state_in=None):
+    def march(self, mode, sampler, o, d, maxt, idx, active, delta_L=None, state_in=None, probe=None):
         """March rays (o, d) over [0, maxt] starting in media ``idx``.
 
         Primal: returns (I, valid). Backward: propagates ``delta_L`` (adjoint
         of I) to the parameters, returns (0, valid). Forward: returns (dI, valid).
         ``state_in`` is the primal I, needed by both derivative modes.
+        ``probe`` (primal only, see the module docstring): returns (I, valid, probe state).
         """
         primal = mode == dr.ADMode.Primal
         n = dr.width(o)
@@ -250,12 +265,13 @@ class Marcher:
         L = dr.opaque(mi.Spectrum, 0, n) if primal else mi.Spectrum(state_in)
         dL = dr.opaque(mi.Spectrum, 0, n)
         valid, crossings, tmin = mi.Bool(False), mi.UInt32(0), mi.Float(0)
+        acc = probe.initial(n) if probe is not None else ()
         scene = self.scene
 
-        def outer_cond(o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, active, valid, crossings, sampler):
+        def outer_cond(o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, acc, active, valid, crossings, sampler):
             return active
 
-        def outer_body(o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, active, valid, crossings, sampler):
+        def outer_body(o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, acc, active, valid, crossings, sampler):
             ray = mi.Ray3f(o, d)
             ray.maxt = maxt       # (Ray3f's third positional argument is the time, not maxt)
             si = scene.ray_intersect(ray, active)
@@ -265,8 +281,8 @@ class Marcher:
             if self.media:
                 seg, t0, t1 = self.segment(idx, o, d, tmin, t_end, active & (idx > 0))
                 valid |= seg
-                Tr, L, dL, sampler = self.march_segment(mode, sampler, o, d, idx, t0, t1, seg,
-                                                        Tr, L, dL, dL_in, depth == 0)
+                Tr, L, dL, acc, sampler = self.march_segment(mode, sampler, o, d, idx, t0, t1, seg,
+                                                             Tr, L, dL, dL_in, depth == 0, acc, probe)
             # end of this stretch: a surface (I0 and where the ray goes on, see
             # integrators.surfaces), or the end of the ray
             bsdf = si.bsdf(ray)
@@ -303,18 +319,21 @@ class Marcher:
             d = dr.select(passes, d_next, d)
             crossings += 1
             active = passes & dr.any(Tr > 0)
-            return o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, active, valid, crossings, sampler
+            return o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, acc, active, valid, crossings, sampler
 
-        state = dr.while_loop((o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, active, valid, crossings, sampler),
-                              outer_cond, outer_body, label="dvr march (%s)" % mode.name)
-        Tr, L, dL, valid = state[8], state[9], state[10], state[12]
+        state = dr.while_loop((o, d, tmin, maxt, idx, depth, pdf, p_bounce, Tr, L, dL, acc, active, valid, crossings,
+                               sampler), outer_cond, outer_body, label="dvr march (%s)" % mode.name)
+        Tr, L, dL, acc, valid = state[8], state[9], state[10], state[11], state[13]
+        if probe is not None:
+            return L, valid, acc
         if primal:
             return L, valid
         return (dL if mode == dr.ADMode.Forward else dr.zeros(mi.Spectrum, n)), valid
 
-    def march_segment(self, mode, sampler, o, d, idx, t0, t1, active, Tr, L, dL, dL_in, first=True):
-        """March one medium segment [t0, t1] (per lane); returns (Tr, L, dL, sampler).
-        first: lanes before the ray's bounce (``Context.first``)."""
+    def march_segment(self, mode, sampler, o, d, idx, t0, t1, active, Tr, L, dL, dL_in, first=True, acc=(),
+                      probe=None):
+        """March one medium segment [t0, t1] (per lane); returns (Tr, L, dL, acc, sampler).
+        first: lanes before the ray's bounce (``Context.first``); acc: the probe's state."""
         primal = mode == dr.ADMode.Primal
         linear = self.quadrature == "linear"
         h = self.per_medium(self.steps, idx)
@@ -326,24 +345,28 @@ class Marcher:
         tau0 = dr.zeros(mi.Spectrum, dr.width(o))
         g0 = dr.zeros(mi.Spectrum, dr.width(o))
         if linear:   # value at the segment start, cached as the first step's start
-            st, al, em = self.properties(idx, p0, active)
+            st, al, em, sample = self.lookup(probe, idx, p0, active)
             tau0 = st if self.attenuate else tau0
             g0 = self.g(source, ctx, idx, p0, wi, st, al, em, active)
+            if probe is not None:
+                acc = probe.start(acc, sample, active)
         t = mi.Float(t0)
         hcur = dr.opaque(mi.Float, 0, dr.width(o)) + u * h   # not a literal: the body changes it
 
-        def body(t, hcur, Tr, L, dL, tau0, g0, active, sampler):
+        def body(t, hcur, Tr, L, dL, tau0, g0, acc, active, sampler):
             b = dr.minimum(t + hcur, t1)
             hs = b - t
             p1 = mi.Point3f(o + self.sample_t(t, b) * d)
             if primal:
-                st, al, em = self.properties(idx, p1, active)
+                st, al, em, sample = self.lookup(probe, idx, p1, active)
                 tau1 = st if self.attenuate else dr.zeros(mi.Spectrum, dr.width(st))
                 g1 = self.g(source, Context(self.scene, sampler, mode, idx, first=first), idx, p1, wi, st, al, em,
                             active)
                 T, _, A, B = step_rule(self.quadrature, hs, tau0, tau1, self.attenuate)
                 c = hs * (A * g0 + B * g1)
                 L = L + dr.select(active, Tr * c, 0)
+                if probe is not None:
+                    acc = probe.step(acc, hs, sample, Tr, L, active)
             else:
                 T, c, tau1, g1, dL = self.replay_step(mode, sampler, source, o, d, idx, t, b, hs, tau0, g0,
                                                       Tr, L, dL, dL_in, active, first)
@@ -357,18 +380,19 @@ class Marcher:
                 Tr = dr.select(roulette, dr.select(survive, Tr / dr.maximum(q, 1e-30), 0), Tr)
             t, hcur = b, mi.Float(h)
             active = active & (t < t1) & dr.any(Tr > 0)
-            return t, hcur, Tr, L, dL, tau1, g1, active, sampler
+            return t, hcur, Tr, L, dL, tau1, g1, acc, active, sampler
 
         if linear:   # carry the step end's values as the next step's start
-            loop_body, state = body, (t, hcur, Tr, L, dL, tau0, g0, mi.Bool(active), sampler)
+            loop_body, state = body, (t, hcur, Tr, L, dL, tau0, g0, acc, mi.Bool(active), sampler)
         else:
-            def loop_body(t, hcur, Tr, L, dL, active, sampler):
-                t, hcur, Tr, L, dL, _, _, active, sampler = body(t, hcur, Tr, L, dL, tau0, g0, active, sampler)
-                return t, hcur, Tr, L, dL, active, sampler
-            state = (t, hcur, Tr, L, dL, mi.Bool(active), sampler)
+            def loop_body(t, hcur, Tr, L, dL, acc, active, sampler):
+                t, hcur, Tr, L, dL, _, _, acc, active, sampler = body(t, hcur, Tr, L, dL, tau0, g0, acc, active,
+                                                                      sampler)
+                return t, hcur, Tr, L, dL, acc, active, sampler
+            state = (t, hcur, Tr, L, dL, acc, mi.Bool(active), sampler)
         state = dr.while_loop(state, lambda *s: s[-2], loop_body, label="dvr step (%s)" % mode.name)
-        Tr, L, dL, sampler = state[2], state[3], state[4], state[-1]
-        return Tr, L, dL, sampler
+        Tr, L, dL, acc, sampler = state[2], state[3], state[4], state[-3], state[-1]
+        return Tr, L, dL, acc, sampler
 
     def sample_t(self, a, b):
         """Where a step [a, b] reads the medium: the midpoint for ``exact``, else the end."""

@@ -1,9 +1,12 @@
-"""Cheap Gauss-Newton steps: the one-wavefront bridge and the CGLS solve of Levenberg-Marquardt.
+"""Cheap Gauss-Newton steps: the one-wavefront bridge, the one-pass TF Jacobian, and the CGLS
+and Cholesky solves of Levenberg-Marquardt.
 
 The one-wavefront path (``fitting.wavefront``) is checked against Mitsuba's own per-view
 ``integrator.render`` / ``render_forward`` / ``render_backward`` (the bridge's per-view path) on
-the same scenes and seeds; ``normal_cg`` against numpy's least-squares solution and the closed
-form of CG's first iterate (the Cauchy step).
+the same scenes and seeds; the one-pass Jacobian (``fitting.tf_jacobian``) against Dr.Jit's
+forward mode, one J v per control point, and central finite differences; ``normal_cg`` and
+``normal_cholesky`` against numpy's least-squares solution and the closed form of CG's first
+iterate (the Cauchy step).
 """
 import numpy as np
 import pytest
@@ -12,7 +15,7 @@ import mitsuba as mi
 from optical_models.fitting import fit as F
 from optical_models.fitting import views as V
 from optical_models.fitting.bridge import SceneRenderer
-from optical_models.fitting.optimise import normal_cg
+from optical_models.fitting.optimise import normal_cg, normal_cholesky
 from test_fit import grid_scene, tf_scene, two_views
 
 
@@ -169,3 +172,95 @@ def test_levenberg_marquardt_with_a_few_cg_iterations_fits_the_tf():
     tau = np.ravel(r.values[key]).reshape(4, -1)
     assert r.final_loss < 5e-7 < r.initial_loss / 1e3
     assert np.abs(tau / np.array([0.02, 0.05, 0.1, 0.2])[:, None] - 1).max() < 0.1, tau
+
+
+ONE_PASS_CASES = [   # model, quadrature, rr_threshold; finite differences where the render is smooth
+    ("dvr_emission_absorption", "riemann", 0.0),
+    ("dvr_emission_absorption", "exact", 0.0),
+    ("dvr_emission_absorption", "linear", 0.0),
+    ("dvr_emission_absorption", "exact", 0.5),    # Russian roulette on most steps (Tr / q)
+    ("dvr_emission", "linear", 0.0),             # no attenuation
+    ("dvr_absorption", "riemann", 0.0),          # no source: the emission columns are 0
+]
+
+
+@pytest.mark.parametrize("model,quadrature,rr", ONE_PASS_CASES)
+def test_one_pass_jacobian_equals_forward_mode_and_finite_differences(model, quadrature, rr):
+    """Every column of the TF's tau and emission from the primal march equals Dr.Jit's J v with a
+    tangent of 1 on that control point (``jacobian``: the forward-mode replay, another pass), to
+    1e-5 of the largest entry of tau's (emission's) columns: measured <= 5.3e-7 here (tau doubled:
+    optical depths up to ~10 across the box, 0.8 per step), 2e-4 at neghip's opaque uniform start,
+    where A and I B cancel in float32. The images are the plain render's, exactly. Along a random
+    direction the columns give central differences (step 1e-3 relative, float32 renders) to 1e-3
+    of the largest entry (measured 4e-5 ... 1.2e-4) where the render is smooth (no roulette)."""
+    scene, vol = tf_scene()
+    keys = F.resolve_keys(mi.traverse(scene), ["tf.tau", "tf.emission"])
+    integrator = mi.load_dict({"type": model, "quadrature": quadrature, "rr_threshold": rr})
+    r = SceneRenderer(scene, keys, two_views(vol, spp=2), integrator=integrator)
+    assert r.wavefront.probe() is not None
+    x = r.values()
+    x[keys[0]] = x[keys[0]] * np.float32(2)
+    img, J = r.linearise(x, 5)
+    assert np.array_equal(img, r.render(x, 5))
+    reference = r.jacobian(x, 5)
+    assert J.shape == reference.shape == (24,) + r.image_shape
+    for block in (slice(0, 12), slice(12, 24)):       # tau's columns, then the emission's
+        peak = np.abs(reference[block]).max()
+        err = np.abs(J[block] - reference[block]).max()
+        assert (peak > 0) == (block.start == 0 or model != "dvr_absorption")
+        assert err <= 1e-5 * peak, (err, peak)
+    if rr:
+        return
+    rng = np.random.default_rng(6)
+    v = {k: rng.standard_normal(x[k].shape).astype(np.float32) for k in keys}
+    eps = 1e-3
+    plus = r.render({k: x[k] * (1 + eps * v[k]) for k in keys}, 5)
+    minus = r.render({k: x[k] * (1 - eps * v[k]) for k in keys}, 5)
+    xv = np.concatenate([(x[k] * v[k]).ravel() for k in keys])
+    jv = np.tensordot(xv, J, axes=1)
+    fd = (plus - minus) / (2 * eps)
+    assert np.abs(fd - jv).max() <= 1e-3 * np.abs(jv).max(), (np.abs(fd - jv).max(), np.abs(jv).max())
+
+
+def test_one_pass_jacobian_applies_only_to_a_transfer_function():
+    """Grids, scattering models and a TF key beside another parameter keep J v per unknown."""
+    scene, vol = grid_scene()
+    sensors = two_views(vol)
+    assert SceneRenderer(scene, F.resolve_keys(mi.traverse(scene), ["sigma_t"]), sensors).wavefront.probe() is None
+    scene, vol = tf_scene()
+    keys = F.resolve_keys(mi.traverse(scene), ["tf.tau", "tf.albedo"])
+    assert SceneRenderer(scene, keys, sensors).wavefront.probe() is None
+    keys = F.resolve_keys(mi.traverse(scene), ["tf.emission"])
+    assert SceneRenderer(scene, keys, sensors).wavefront.probe() is not None
+
+
+def test_levenberg_marquardt_on_the_tf_renders_no_forward_pass(monkeypatch):
+    """fit()'s default for 24 TF unknowns (dense Cholesky) takes every Jacobian from the primal
+    march: no J v is rendered, the column norms included. 8 steps from half the truth: the loss
+    went 0.0199 -> 2.67e-6 (7400x), the same to 5 digits as with lineax's QR on J v columns (one
+    forward pass per control point); 1000x leaves 7x."""
+    def refuse(*args):
+        raise AssertionError("a J v was rendered")
+    scene, vol = tf_scene()
+    sensors = two_views(vol)
+    targets = list(V.render_views(scene, sensors))
+    keys = F.resolve_keys(mi.traverse(scene), ["tf.tau", "tf.emission"])
+    truth = SceneRenderer(scene, keys, sensors).values()
+    monkeypatch.setattr(SceneRenderer, "jvp", refuse)
+    r = F.fit(scene, targets, sensors, params={k: v * 0.5 for k, v in truth.items()}, optimiser="lm",
+              max_steps=8, progress=False)
+    assert r.final_loss < r.initial_loss / 1000, (r.initial_loss, r.final_loss)
+
+
+def test_normal_cholesky_solves_least_squares_and_its_transpose():
+    import jax
+    import lineax as lx
+    with jax.enable_x64(True):
+        a, b, op, vec = _least_squares(2)
+        x = lx.linear_solve(op, vec, normal_cholesky()).value
+        assert np.allclose(np.asarray(x), np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
+        solver = normal_cholesky()
+        state, _ = solver.transpose(solver.init(op, {}), {})
+        c = np.random.default_rng(3).standard_normal(a.shape[1])
+        y = solver.compute(state, jax.numpy.asarray(c), {})[0]
+        assert np.allclose(np.asarray(y), np.linalg.pinv(a).T @ c, rtol=1e-9, atol=1e-12)

@@ -87,9 +87,7 @@ class ImageMap:
         if dense:
             def host_linearise(x):
                 with _HOST:
-                    seed = self.seed()
-                    x = _host(x)
-                    return self.render(x, seed), self.jacobian(x, seed)
+                    return self.linearise(_host(x), self.seed())
 
             @jax.custom_jvp
             def render_dense(x):
@@ -120,6 +118,11 @@ class ImageMap:
         return render
 
 
+    def linearise(self, values, seed):
+        """(R(x), the dense Jacobian ``jacobian``) at one point and seed."""
+        return self.render(values, seed), self.jacobian(values, seed)
+
+
 class SceneRenderer(ImageMap):
     """Renders ``sensors`` of ``scene`` for given values of the parameters ``keys``.
 
@@ -135,6 +138,7 @@ class SceneRenderer(ImageMap):
                  attribute ``WAVEFRONT`` is the default; False: one render call per view).
     """
     WAVEFRONT = True
+    ONE_PASS = True         # False: the dense Jacobian always by J v per unknown (benchmarks/fit_gn.py)
 
     def __init__(self, scene, keys, sensors=None, integrator=None, spp=None, fresh_seeds=False, seed=0,
                  wavefront=None):
@@ -243,6 +247,13 @@ class SceneRenderer(ImageMap):
             self._release(values)
         self.renders += 2 * len(self.sensors)
         return grads
+
+    def linearise(self, values, seed):
+        """(R(x), dense J): one march for both where ``Wavefront.probe`` applies (a transfer
+        function's tau and emission, ``fitting.tf_jacobian``), else ``render`` then ``jacobian``."""
+        if self.ONE_PASS and self.wavefront and self.wavefront.probe() is not None:
+            return self.wavefront.linearise(values, seed)
+        return super().linearise(values, seed)
 
     def jacobian(self, values, seed):
         """Dense J [n, N, h, w, C]: one forward-mode render per unknown (keys in order, C order).

@@ -16,8 +16,11 @@ Solvers (defaults chosen as measured in DESIGN.md): ``lbfgs`` for
 deterministic models, ``adam`` (optax through ``optx.OptaxMinimiser``, a fresh
 seed per step) for Monte Carlo ones, ``lm`` (Levenberg-Marquardt) when few
 parameters are fitted: in float64 on Marquardt-scaled unknowns, with the dense
-Jacobian (one forward-mode render per unknown) and a QR solve up to
-LM_DENSE_MAX unknowns, matrix-free normal-equations CG above. Grids may be
+Jacobian and a Cholesky solve of the damped normal equations up to LM_DENSE_MAX
+unknowns, matrix-free normal-equations CG above. The dense Jacobian of a transfer
+function's tau and emission under the deterministic rungs comes from the primal march
+itself (``tf_jacobian``: every column for about one render); of anything else, from one
+forward-mode render per unknown (per control point for RGB values). Grids may be
 fitted coarse to fine (``dr.resample`` between levels). A transfer function's tau and emission
 under emission-absorption default to ``tf``, the staged fit of ``tf_fit`` (a scale search, coarse to
 fine control points, the emission solved linearly), which needs no good start. Steps run one by one, so a
@@ -44,8 +47,8 @@ OPTIMISERS = ("lbfgs", "adam", "lm", "tf")
 PARAMETERISATIONS = ("log", "softplus")
 LOSSES = ("l2", "l1")
 LM_MAX_PARAMS = 256          # default to Levenberg-Marquardt up to this many unknowns
-LM_DENSE_MAX = 64            # up to this many: dense Jacobian (n forward renders) + QR, else normal CG
-LM_SOLVERS = ("qr", "cg")
+LM_DENSE_MAX = 64            # up to this many: dense Jacobian + Cholesky, else normal CG
+LM_SOLVERS = ("cholesky", "qr", "cg")
 ALIASES = {"sigma_t": (".sigma_t.data", ".sigma_t.value.value", ".sigma_t"),
            "albedo": (".albedo.data", ".albedo.value.value", ".albedo"),
            "emission": (".emission.data", ".emission.value.value", ".emission"),
@@ -184,9 +187,10 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
     learning_rate: Adam's rate (a float or an optax schedule), or a list of them, one per
               coarse-to-fine level (a fine level's per-voxel Monte Carlo gradient is noisier).
     held_out: (sensor, target image) scored after the fit (PSNR, RMSE).
-    lm_solver: Levenberg-Marquardt's linear solve: 'qr' (the dense Jacobian, one
-              forward-mode render per unknown, solved exactly) or 'cg' (matrix-free
-              CG on the normal equations); default qr up to LM_DENSE_MAX unknowns.
+    lm_solver: Levenberg-Marquardt's linear solve: 'cholesky' or 'qr' (the dense
+              Jacobian, see above, solved exactly: Cholesky on the damped normal equations,
+              ``optimise.normal_cholesky``, or lineax's QR) or 'cg' (matrix-free CG on the
+              normal equations); default cholesky up to LM_DENSE_MAX unknowns.
     render_full_grid: coarse-to-fine levels are upsampled (linearly, in JAX) to the
               full grid before rendering, so the scene's grids keep one resolution
               (for media that cannot change it, e.g. the dvr medium's majorant under
@@ -242,7 +246,7 @@ def fit(scene, targets, sensors=None, params=None, model=None, loss="l2", optimi
     if cg_steps is None:
         cg_steps = int(min(n_unknowns, LM_MAX_PARAMS))
     if lm_solver is None:
-        lm_solver = "qr" if n_unknowns <= LM_DENSE_MAX else "cg"
+        lm_solver = "cholesky" if n_unknowns <= LM_DENSE_MAX else "cg"
     elif lm_solver not in LM_SOLVERS:
         raise InputError("lm_solver %r: not one of %s" % (lm_solver, ", ".join(LM_SOLVERS)))
     if workers is None:
@@ -299,7 +303,7 @@ def _levelled(renderer, target, keys, init, loss, parameterisation, tv_weight, b
               lm_solver, coarse_to_fine, render_full_grid, learning_rate, cg_steps, max_steps, stochastic):
     """(run, values, levels): the grids' coarse-to-fine levels, one optimistix solver run each."""
     run = Run(renderer, target, keys, loss, parameterisation, tv_weight, budget, progress)
-    run.dense = optimiser == "lm" and lm_solver == "qr"
+    run.dense = optimiser == "lm" and lm_solver in ("cholesky", "qr")
     levels = _levels(init, coarse_to_fine)
     rates = list(learning_rate) if isinstance(learning_rate, (list, tuple)) else [learning_rate] * len(levels)
     if len(rates) != len(levels):

@@ -70,8 +70,9 @@ def total_variation(x, eps=1e-3):
 
 
 def make_solver(optimiser, learning_rate, cg_steps, lm_solver="cg"):
-    """The optimistix solver; ``lm_solver``: 'qr' (dense), 'cg' (``normal_cg``: CGLS, ``cg_steps``
-    iterations at most) or 'lineax-cg' (lineax's Normal(CG), one product pair more per solve)."""
+    """The optimistix solver; ``lm_solver``: 'cholesky' (dense, ``normal_cholesky``), 'qr' (dense,
+    lineax's QR), 'cg' (``normal_cg``: CGLS, ``cg_steps`` iterations at most) or 'lineax-cg'
+    (lineax's Normal(CG), one product pair more per solve)."""
     import lineax as lx
     import optax
     import optimistix as optx
@@ -79,12 +80,63 @@ def make_solver(optimiser, learning_rate, cg_steps, lm_solver="cg"):
         return optx.OptaxMinimiser(optax.adam(learning_rate), rtol=0.0, atol=0.0)
     if optimiser == "lm" and lm_solver == "qr":
         return optx.LevenbergMarquardt(rtol=1e-9, atol=1e-12, linear_solver=lx.QR())
+    if optimiser == "lm" and lm_solver == "cholesky":
+        return optx.LevenbergMarquardt(rtol=1e-9, atol=1e-12, linear_solver=normal_cholesky())
     if optimiser == "lm" and lm_solver == "lineax-cg":
         return optx.LevenbergMarquardt(rtol=1e-9, atol=1e-12,
                                        linear_solver=lx.Normal(lx.CG(rtol=1e-8, atol=1e-14, max_steps=cg_steps)))
     if optimiser == "lm":
         return optx.LevenbergMarquardt(rtol=1e-9, atol=1e-12, linear_solver=normal_cg(cg_steps))
     return optx.LBFGS(rtol=1e-7, atol=1e-10)
+
+
+def normal_cholesky():
+    """A lineax solver for a dense least-squares problem min |A x - b|: A materialised (n columns),
+    then A^T A x = A^T b by Cholesky, in A's dtype (float64 under Levenberg-Marquardt, whose damping
+    keeps A^T A = J^T J + lambda I positive definite). It squares A's condition number, which the
+    Marquardt-scaled, damped float64 system affords (J itself is float32-accurate), and it avoids
+    LAPACK's QR of the tall [m + n, n] matrix: on 2 cores that QR's OpenBLAS threads spun against
+    Dr.Jit's and the other processes, 0.2-2.5 s per 36-unknown step for a 0.05 s Jacobian
+    (``benchmarks/fit_gn.py``). Full rank is assumed (a damped system is)."""
+    return _normal_cholesky_class()()
+
+
+@functools.lru_cache(maxsize=None)
+def _normal_cholesky_class():
+    import equinox.internal as eqxi
+    import jax.numpy as jnp
+    import jax.scipy as jsp
+    import lineax as lx
+    from lineax._solver.misc import (pack_structures, ravel_vector, transpose_packed_structures,
+                                     unravel_solution)
+
+    class NormalCholesky(lx.AbstractLinearSolver):
+        def init(self, operator, options):
+            a = operator.as_matrix()
+            factor = jsp.linalg.cho_factor(a.T @ a)[0]
+            return (a, factor), eqxi.Static(False), pack_structures(operator)
+
+        def compute(self, state, vector, options):
+            (a, factor), transposed, structures = state
+            v = ravel_vector(vector, structures)
+            if transposed.value:      # (A^+)^T v = A (A^T A)^-1 v
+                x = a @ jsp.linalg.cho_solve((factor, False), v)
+            else:                     # A^+ v = (A^T A)^-1 A^T v
+                x = jsp.linalg.cho_solve((factor, False), a.T @ v)
+            return unravel_solution(x, structures), lx.RESULTS.successful, {}
+
+        def transpose(self, state, options):
+            matrices, transposed, structures = state
+            return (matrices, eqxi.Static(not transposed.value), transpose_packed_structures(structures)), {}
+
+        def conj(self, state, options):
+            (a, factor), transposed, structures = state
+            return ((a.conj(), factor.conj()), transposed, structures), {}
+
+        def assume_full_rank(self):
+            return True
+
+    return NormalCholesky
 
 
 def normal_cg(max_steps, rtol=1e-8):

@@ -41,6 +41,7 @@ class Wavefront:
         self._rays = (None, None)       # ((seed, spp), (ray, weight)) of the last rays
         self._primal = (None, None)     # ((stamp, seed, spp), L) of the last primal
         self._marcher = None
+        self._probe = None              # (TFJacobian or None,) once asked
 
     @staticmethod
     def supports(renderer):
@@ -99,8 +100,8 @@ class Wavefront:
     def spp(self):
         return int(self.r.spp or self.r.sensors[0].sampler().sample_count())
 
-    def _sample(self, mode, sampler, ray, delta_L=None, state_in=None):
-        """``DVRIntegrator.sample``'s march, with no surface light: every shape is a null boundary,
+    def marcher(self):
+        """``DVRIntegrator.sample``'s marcher, with no surface light: every shape is a null boundary,
         where the rung's ``surfaces=lit`` term is zero, and skipping it halves the trace."""
         from integrators import march
         integ = self.r.integrator
@@ -108,8 +109,20 @@ class Wavefront:
             integ.check_steps(self.r.scene)
             self._marcher = march.Marcher(self.r.scene, source=integ.source(self.r.scene), attenuate=integ.attenuate,
                                           lit=None, **integ.marcher_args())
-        m = self._marcher
-        return m.march(mode, sampler, ray.o, ray.d, ray.maxt, m.sensor_index, True, delta_L=delta_L, state_in=state_in)
+        return self._marcher
+
+    def _sample(self, mode, sampler, ray, delta_L=None, state_in=None, probe=None):
+        m = self.marcher()
+        return m.march(mode, sampler, ray.o, ray.d, ray.maxt, m.sensor_index, True, delta_L=delta_L, state_in=state_in,
+                       probe=probe)
+
+    def probe(self):
+        """The one-pass TF Jacobian (``fitting.tf_jacobian``) for these keys, or None where it does not apply."""
+        from optical_models.fitting.tf_jacobian import TFJacobian
+        if self._probe is None:
+            medium = TFJacobian.applies(self.r, self.marcher())
+            self._probe = (TFJacobian(self.r.keys, medium, self.marcher()),) if medium is not None else (None,)
+        return self._probe[0]
 
     def _develop(self, value):
         """Images [N, h, w, C] from per-sample values: the box filter's mean over each pixel's samples."""
@@ -140,6 +153,29 @@ class Wavefront:
         import mitsuba as mi
         L = self.primal_state(values, seed)
         return self._develop(mi.Spectrum(L) * self.rays(seed)[1])
+
+    def linearise(self, values, seed):
+        """(images [N, h, w, C], J [n, N, h, w, C]) in one march with the ``probe``: the primal
+        radiance and every column (keys in order, entries in C order), kept as the primal at (values, seed)."""
+        import drjit as dr
+        import mitsuba as mi
+        probe = self.probe()
+        self.r.set(values)
+        ray, weight, sampler = self.rays(seed)
+        with dr.suspend_grad():
+            L, _, acc = self._sample(dr.ADMode.Primal, sampler, ray, probe=probe)
+            columns = probe.columns(acc, mi.Spectrum(L))
+            dr.eval(L, columns)
+        self._primal = (self._stamp(values, seed), L)
+        self.r.renders += len(self.r.sensors)
+        # develop every column at once: [m, C, lanes] -> the mean over each pixel's samples
+        n, h, w, c = self.r.image_shape
+        cols = np.stack([np.asarray(mi.Spectrum(col) * weight, np.float32)[:c] for per in columns for col in per])
+        cols = cols.reshape(len(cols), c, n, h, w, self.spp()).mean(axis=-1, dtype=np.float64)
+        J = np.zeros((len(cols), c) + self.r.image_shape, np.float32)
+        for ch in range(c):      # the column of (entry, channel ch) has only channel ch
+            J[:, ch, ..., ch] = cols[:, ch]
+        return self._develop(mi.Spectrum(L) * weight), J.reshape((-1,) + self.r.image_shape)
 
     def jvp(self, values, seed, tangents):
         import drjit as dr
