@@ -15,14 +15,20 @@ Settings, side by side in one process (``--settings``):
   marching its own primal again; the linear solve as ``fit()`` picks it (QR on the dense
   Jacobian up to 64 unknowns; above, CG with the same budget as ``after`` so that the step fits
   in the run: ``fit()``'s default budget is min(n, 256) iterations).
-- ``after``: all views in one wavefront (``bridge.Wavefront``) with the primal radiance kept for
-  the derivative passes, and CG with a budget of ``--cg`` iterations (Marquardt-scaled unknowns:
-  Jacobi-preconditioned).
+- ``after-qr``: all views in one wavefront (``fitting.wavefront``) with the primal radiance kept
+  for the derivative passes, the dense Jacobian from one J v per control point (all RGB channels
+  at once), lineax's QR;
+- ``after``: the one wavefront, and CG with a budget of ``--cg`` iterations (Marquardt-scaled
+  unknowns: Jacobi-preconditioned);
+- ``exact-jacobian``: up to 64 unknowns only, the dense Jacobian of the TF from the primal march
+  itself (``fitting.tf_jacobian``, where it applies: the 36-unknown problem; else J v columns) and
+  ``optimise.normal_cholesky`` (``fit()``'s default); ``exact-jacobian-qr`` the same with QR.
 
-Per step: the median seconds of steps 2.. (the first compiles), the primal renders, J v and J^T w
-it made, and its cost in renders: seconds / the time of one primal render of all the views at the
-same size and spp, timed in the same process both ways (per view, as ``integrator.render`` and
-the targets do it, and as one wavefront). Writes benchmarks/results/fit_gn.json and
+Per step: the median seconds of steps 2.. (the first compiles), the primal renders, J v, J^T w and
+one-pass linearisations it made, and its cost in renders: seconds / the time of one primal render
+of all the views at the same size and spp, timed in the same process both ways (per view, as
+``integrator.render`` and the targets do it, and as one wavefront); where the one pass applies,
+also its own time alone (images and Jacobian). Writes benchmarks/results/fit_gn.json and
 benchmarks/charts/fit_gn.png.
 """
 import argparse
@@ -67,7 +73,7 @@ class Counted:
     """Counts SceneRenderer.render / jvp / vjp calls (the benchmark's instrumentation only)."""
 
     def __init__(self, cls):
-        self.cls, self.calls, self.saved = cls, {"render": 0, "jvp": 0, "vjp": 0}, {}
+        self.cls, self.calls, self.saved = cls, {"render": 0, "jvp": 0, "vjp": 0, "linearise": 0}, {}
 
     def __enter__(self):
         for name in self.calls:
@@ -100,12 +106,34 @@ def render_seconds(mi, dr, scene, keys, sensors, wavefront, repeats=3):
     return float(np.median(ts))
 
 
-SETTINGS = {   # name: (one wavefront, linear solve up to 64 unknowns, above)
-    "before": (False, "qr", "lineax-cg"),
-    "after-qr": (True, "qr", None),
-    "after": (True, "cg", "cg"),
+def linearise_seconds(mi, dr, scene, keys, sensors, repeats=3):
+    """Median seconds of one one-pass linearisation (images and the dense Jacobian) of all the
+    views, or None where it does not apply."""
+    from optical_models.fitting.bridge import SceneRenderer
+    r = SceneRenderer(scene, keys, sensors, spp=SPP)
+    if r.wavefront is None or r.wavefront.probe() is None:
+        return None
+    x = r.values()
+    r.linearise(x, 0)
+    ts = []
+    for i in range(repeats):
+        xi = {k: v * np.float32(1 + 0.01 * (i + 1)) for k, v in x.items()}
+        t = time.perf_counter()
+        r.linearise(xi, 0)
+        dr.sync_thread()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+SETTINGS = {   # name: (one wavefront, one-pass Jacobian, linear solve up to 64 unknowns, above)
+    "before": (False, False, "qr", "lineax-cg"),
+    "after-qr": (True, False, "qr", None),
+    "after": (True, False, "cg", "cg"),
+    "exact-jacobian": (True, True, "cholesky", None),
+    "exact-jacobian-qr": (True, True, "qr", None),
 }
-SOLVES = {"qr": "dense Jacobian + QR", "lineax-cg": "lineax Normal(CG), %d it.", "cg": "CGLS (normal_cg), %d it."}
+SOLVES = {"qr": "dense Jacobian + QR", "cholesky": "dense Jacobian + Cholesky", "lineax-cg": "lineax Normal(CG), %d it.",
+          "cg": "CGLS (normal_cg), %d it."}
 
 
 def step_cost(om, mi, dr, problem, setting, steps, cg):
@@ -114,7 +142,7 @@ def step_cost(om, mi, dr, problem, setting, steps, cg):
     from optical_models.fitting import views as V
     from optical_models.fitting.bridge import SceneRenderer
     n = int(problem)
-    wavefront, small, large = SETTINGS[setting]
+    wavefront, one_pass, small, large = SETTINGS[setting]
     solve = small if n <= F.LM_DENSE_MAX else large
     if solve is None:
         return None
@@ -124,34 +152,38 @@ def step_cost(om, mi, dr, problem, setting, steps, cg):
     held_target = V.render_views(true, [held])[0]
     keys = F.resolve_keys(mi.traverse(scene), list(params))
     log = []
-    # fit() takes 'qr' or 'cg'; the old lineax solve is swapped in under the name 'cg'
-    SceneRenderer.WAVEFRONT = wavefront
+    # fit() takes 'cholesky', 'qr' or 'cg'; the old lineax solve is swapped in under the name 'cg'
+    SceneRenderer.WAVEFRONT, SceneRenderer.ONE_PASS = wavefront, one_pass
     F.make_solver = lambda o, lr, k, lm: O.make_solver(o, lr, k, solve if lm == "cg" else lm)
     try:
         with Counted(SceneRenderer) as counted, O.step_hook(lambda dt: log.append((dt, dict(counted.calls)))):
             r = F.fit(scene, list(targets), sensors, params=params, optimiser="lm",
-                      lm_solver="qr" if solve == "qr" else "cg", cg_steps=cg, max_steps=steps, spp=SPP,
+                      lm_solver=solve if solve in ("qr", "cholesky") else "cg", cg_steps=cg, max_steps=steps, spp=SPP,
                       held_out=(held, held_target), progress=False)
     finally:
-        SceneRenderer.WAVEFRONT, F.make_solver = True, O.make_solver
+        SceneRenderer.WAVEFRONT, SceneRenderer.ONE_PASS, F.make_solver = True, True, O.make_solver
     per_view = render_seconds(mi, dr, scene, keys, sensors, False)
     one_launch = render_seconds(mi, dr, scene, keys, sensors, True)
+    one_pass_s = linearise_seconds(mi, dr, scene, keys, sensors) if one_pass else None
     dts = [dt for dt, _ in log[1:]]
     counts = [{k: log[i][1][k] - log[i - 1][1][k] for k in log[i][1]} for i in range(1, len(log))]
     step_s = float(np.median(dts))
     median = lambda key: float(np.median([c[key] for c in counts]))
-    return {"unknowns": n, "setting": setting, "wavefront": wavefront,
+    return {"unknowns": n, "setting": setting, "wavefront": wavefront, "one_pass_jacobian": one_pass_s is not None,
             "linear_solve": SOLVES[solve] % cg if "%" in SOLVES[solve] else SOLVES[solve],
             "steps": len(log), "step_s": step_s, "step_s_all": dts, "first_step_s": log[0][0],
             "renders_per_step": median("render"), "jvps_per_step": median("jvp"), "vjps_per_step": median("vjp"),
+            "one_pass_linearisations_per_step": median("linearise") if one_pass_s is not None else 0.0,
             "render_s_per_view_calls": per_view, "render_s_one_launch": one_launch,
+            "one_pass_s": one_pass_s, "one_pass_in_renders_one_launch": one_pass_s / one_launch if one_pass_s else None,
             "step_in_renders_per_view_calls": step_s / per_view, "step_in_renders_one_launch": step_s / one_launch,
             "loss_initial": r.initial_loss, "loss_final": r.final_loss, "held_out_psnr_db": r.held_out["psnr_db"]}
 
 
 def chart(rows):
     fig, axes = subplots(1, 2, figsize=(13, 6))
-    for setting, style in (("before", "o--"), ("after-qr", "^:"), ("after", "s-")):
+    for setting, style in (("before", "o--"), ("after-qr", "^:"), ("after", "s-"), ("exact-jacobian", "D-"),
+                           ("exact-jacobian-qr", "v:")):
         for solve in sorted({r["linear_solve"] for r in rows if r["setting"] == setting}):
             sel = sorted((r for r in rows if r["setting"] == setting and r["linear_solve"] == solve),
                          key=lambda r: r["unknowns"])
@@ -192,8 +224,9 @@ def main(argv=None):
         return
     load0 = list(os.getloadavg())
     rows = []
-    print("%8s %-8s %-30s %8s %7s %5s %5s %10s %10s %9s" % ("unknowns", "setting", "linear solve", "step s", "renders",
-                                                            "J v", "J^T w", "x render*", "x render1", "PSNR dB"))
+    print("%8s %-17s %-30s %8s %7s %5s %5s %5s %10s %10s %9s" % (
+        "unknowns", "setting", "linear solve", "step s", "renders", "J v", "J^T w", "1pass", "x render*", "x render1",
+        "PSNR dB"))
     runs = [(p, s, k) for p in args.problems for s in args.settings
             for k in (args.cg if s == "after" else [max(args.cg)])]
     for p, s, k in runs:
@@ -207,11 +240,15 @@ def main(argv=None):
         if row is None:
             continue
         rows.append(row)
-        print("%8d %-8s %-30s %8.2f %7.0f %5.0f %5.0f %10.1f %10.1f %9.2f" % (
+        print("%8d %-17s %-30s %8.2f %7.0f %5.0f %5.0f %5.0f %10.1f %10.1f %9.2f" % (
             row["unknowns"], s, row["linear_solve"], row["step_s"], row["renders_per_step"], row["jvps_per_step"],
-            row["vjps_per_step"], row["step_in_renders_per_view_calls"], row["step_in_renders_one_launch"],
-            row["held_out_psnr_db"]), flush=True)
-    print("x render*: step / one render of all views as per-view calls; x render1: / one wavefront render")
+            row["vjps_per_step"], row["one_pass_linearisations_per_step"], row["step_in_renders_per_view_calls"],
+            row["step_in_renders_one_launch"], row["held_out_psnr_db"]), flush=True)
+        if row["one_pass_s"]:
+            print("%8s one pass alone (images + Jacobian): %.3f s = %.2f one-launch renders" % (
+                "", row["one_pass_s"], row["one_pass_in_renders_one_launch"]), flush=True)
+    print("x render*: step / one render of all views as per-view calls; x render1: / one wavefront render; "
+          "1pass: one-pass linearisations (images + dense Jacobian, fitting.tf_jacobian)")
     kw = {"out_dir": args.out} if args.out else {}
     result = {"benchmark": "fit_gn", "views": VIEWS, "size": SIZE, "spp": SPP, "steps": args.steps, "cg": args.cg,
               "loadavg_start": load0, "rows": rows}

@@ -236,9 +236,9 @@ def test_one_pass_jacobian_applies_only_to_a_transfer_function():
 
 def test_levenberg_marquardt_on_the_tf_renders_no_forward_pass(monkeypatch):
     """fit()'s default for 24 TF unknowns (dense Cholesky) takes every Jacobian from the primal
-    march: no J v is rendered, the column norms included. 8 steps from half the truth: the loss
-    went 0.0199 -> 2.67e-6 (7400x), the same to 5 digits as with lineax's QR on J v columns (one
-    forward pass per control point); 1000x leaves 7x."""
+    march: no J v is rendered, the exact column norms included. 8 steps from half the truth: the
+    loss went 0.0199 -> 3.93e-6 (5000x), the same to 5 digits as with lineax's QR on J v columns
+    (one forward pass per control point); 1000x leaves 5x."""
     def refuse(*args):
         raise AssertionError("a J v was rendered")
     scene, vol = tf_scene()

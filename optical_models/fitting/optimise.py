@@ -297,17 +297,23 @@ class Run:
             return self._level(li, n_levels, values, solver, optimiser, max_steps, stochastic)
 
     def _column_norms(self, z, render, probes=HUTCHINSON_PROBES):
-        """sqrt(diag(J^T J)) of the residuals at z: E[(J^T w)^2] over Rademacher w."""
+        """sqrt(diag(J^T J)) of the residuals at z: exact from the dense Jacobian (``dense``), else
+        E[(J^T w)^2] over ``probes`` Rademacher w."""
         import jax
         import jax.numpy as jnp
-        r, pullback = jax.vjp(lambda y: self.residuals(y, render)[0], z)
-        rng = np.random.default_rng(12345)
-        acc = {k: 0.0 for k in self.keys}
-        for _ in range(probes):
-            w = jnp.asarray(rng.choice([-1.0, 1.0], r.shape), r.dtype)
-            (g,) = pullback(w)
-            acc = {k: acc[k] + np.asarray(g[k], np.float64) ** 2 for k in self.keys}
-        d = {k: np.sqrt(acc[k] / probes) for k in self.keys}
+        residuals = lambda y: self.residuals(y, render)[0]
+        if self.dense:      # one linearisation, every column
+            jac = jax.jacfwd(residuals)(z)
+            d = {k: np.sqrt(np.sum(np.asarray(jac[k], np.float64) ** 2, axis=0)) for k in self.keys}
+        else:
+            r, pullback = jax.vjp(residuals, z)
+            rng = np.random.default_rng(12345)
+            acc = {k: 0.0 for k in self.keys}
+            for _ in range(probes):
+                w = jnp.asarray(rng.choice([-1.0, 1.0], r.shape), r.dtype)
+                (g,) = pullback(w)
+                acc = {k: acc[k] + np.asarray(g[k], np.float64) ** 2 for k in self.keys}
+            d = {k: np.sqrt(acc[k] / probes) for k in self.keys}
         peak = max(float(v.max()) for v in d.values())
         return {k: np.maximum(v, 1e-3 * peak if peak > 0 else 1.0) for k, v in d.items()}
 
@@ -326,8 +332,7 @@ class Run:
         tags, options = frozenset(), {}
         self.scale, self.unit = 1.0, None
         if optimiser == "lm":
-            # a dense Jacobian makes probes free: take enough for near-exact norms
-            unit = self._column_norms(z, render, 256 if self.dense else HUTCHINSON_PROBES)
+            unit = self._column_norms(z, render)
             self.unit = {k: jnp.asarray(v, dtype) for k, v in unit.items()}
             z = {k: z[k] * self.unit[k] for k in self.keys}
         elif optimiser == "lbfgs":
