@@ -149,7 +149,8 @@ def run_scene(name, scene, spp_ref, spp, log):
 
 EQUAL_ERROR = {"scenes": {"cube": "HG cube: dvr sigma_t 1.5 over [-1, 1]^3 (optical depth 3 across), albedo 0.9, HG g 0.5",
                           "smoke": "the smoke scene above (isotropic, albedo 0.9), S8 on it resampled to 32³"},
-               "grid": ("dvr_discrete_ordinates", {"order": 8, "resolution": R32, "tol": 1e-2}), "mc_spp": (16, 256, 1024)}
+               "grid": ("dvr_discrete_ordinates", {"order": 8, "resolution": R32, "tol": 3e-3, "stop": "max"}),
+               "mc_spp": (16, 256, 1024)}
 
 
 def equal_error(name, size, spp_ref, spp, log):
@@ -160,9 +161,11 @@ def equal_error(name, size, spp_ref, spp, log):
     process's first solve (JAX compilation included, or loaded from the persistent cache when an earlier
     process compiled the same programs: jax_cache_entries counts its files at the start);
     warm_solve_s: the same solve again by a second integrator in this process (compiled), ratio_warm
-    with it (MC's times are warm too). The solve's tol 1e-2 (default 1e-4) is matched to the grid's own
-    error: against a tol-1e-6 solve its scatter field is off by 0.10% (cube, 9 sweeps) and 0.13% (smoke,
-    38 sweeps) in relative L2, where the images' errors are 1.7% and 7.5%."""
+    with it (MC's times are warm too); again_wall_s: that second integrator's whole first render
+    (resampling, the supersampled first-collision walks, solve, moments, render; compiled). The solve's
+    tol 3e-3 with stop 'max' (default 1e-4, elementwise) is matched to the grid's own error: against a
+    tol-1e-6 GMRES solve the gather's moments are off by 0.35% (cube, 8 sweeps) and 0.21% (smoke, 23
+    sweeps) in relative L2 (``solvers/ordinates.py``), where the images' errors are ~1.6% and ~2.6%."""
     import mitsuba as mi
     scene = cube_scene(size, 1.5, {"type": "hg", "g": 0.5}) if name == "cube" else smoke_scene(size)
     log("scene %s" % name)
@@ -175,7 +178,7 @@ def equal_error(name, size, spp_ref, spp, log):
         warnings.simplefilter("ignore")
         x, cold = timed_render(scene, integ, spp, 1)
         _, warm = timed_render(scene, integ, spp, 2)
-        timed_render(scene, again, spp, 3)
+        _, again_wall = timed_render(scene, again, spp, 3)
     e_grid = _err(x, ref, noise, 0.0)[0]
     t_grid = float(integ.solution.solve_time) + warm
     t_again = float(again.solution.solve_time) + warm
@@ -190,12 +193,13 @@ def equal_error(name, size, spp_ref, spp, log):
     t_mc = last["warm_s"] * (last["rel_l2"] / max(e_grid, 1e-9)) ** 2
     out = {"description": EQUAL_ERROR["scenes"][name], "reference": refinfo, "grid": {
         "model": model, "params": params, "spp": spp, "rel_l2": e_grid, "solve_s": float(integ.solution.solve_time),
-        "warm_solve_s": float(again.solution.solve_time), "warm_render_s": warm, "cold_s": cold, "time_s": t_grid,
+        "warm_solve_s": float(again.solution.solve_time), "again_wall_s": again_wall, "warm_render_s": warm, "cold_s": cold, "time_s": t_grid,
         "iterations": int(np.max(integ.solution.iterations)), "method": integ.solution.method},
         "mc": points, "mc_time_at_grid_error_s": t_mc, "ratio": t_grid / t_mc, "ratio_warm": t_again / t_mc}
-    log("  %s %s: error %.4f, solve %.1f s (again %.1f s) + render %.2f s (cold %.1f s); MC for that error "
-        "%.2f s; ratio %.2f (warm solve %.2f)" % (model, params, e_grid, out["grid"]["solve_s"], out["grid"]["warm_solve_s"],
-                                                  warm, cold, t_mc, out["ratio"], out["ratio_warm"]))
+    log("  %s %s: error %.4f, solve %.1f s (again %.1f s, its whole render %.1f s) + render %.2f s (cold %.1f s); "
+        "MC for that error %.2f s; ratio %.2f (warm solve %.2f)"
+        % (model, params, e_grid, out["grid"]["solve_s"], out["grid"]["warm_solve_s"], again_wall, warm, cold, t_mc,
+           out["ratio"], out["ratio_warm"]))
     return out
 
 

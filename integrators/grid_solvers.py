@@ -36,7 +36,10 @@ zonal R +163% -> +14% (width 8: +6%).
 
 The medium is resampled on ``resolution`` voxels along its longest axis
 (default: its own grid, at most 16), or on ``resolution = "nx ny nz"`` voxels
-(e.g. a wide thin slab), by 2x supersampling and block averaging.
+(e.g. a wide thin slab), by 2x supersampling and block averaging. The lights' first-collision
+source is taken from the 2x supersampled grid (``solvers.first_collision``: each solver cell
+scatters first what its eight sub-cells scatter; measured on the 32³ smoke of
+``benchmarks.grid_solvers``, S8: image error 0.055 -> 0.026 against dvr_multiple_mc).
 Lights: directional, point and constant (sky) emitters. The solution is
 cached per scene state (media and emitter parameter values) and re-solved
 only when they change; ``export`` writes the stored moments as a Mitsuba .vol.
@@ -174,15 +177,18 @@ class GridSolverIntegrator(SingleScatter):
             self._grey = grey
         if grey:
             sigma_t, albedo, emission, lights = sigma_t[..., :1], albedo[..., :1], emission[..., :1], grey_lights(lights)
-        gm = grid.GridMedium(sigma_t, albedo, emission, spacing, origin).block_average(2)
+        fine = grid.GridMedium(sigma_t, albedo, emission, spacing, origin)
+        gm = fine.block_average(2)
         f, phase = self._truncation
-        solution = self.solve(delta_m.scale_medium(gm, f), lights, phase)
+        # the lights' first-collision source from the supersampled grid (``solvers.first_collision``)
+        solution = self.solve(delta_m.scale_medium(gm, f), lights, phase, delta_m.scale_medium(fine, f))
         if grid.concrete(solution.scatter):
             self.solution = solution
             if not solution.converged:
                 warnings.warn("integrator %s: the grid solve did not converge (%s)" % (self.name, solution.summary()))
         out = delta_m.source_moments(solution, gm if f else None, lights, self._phase,
-                                     lambda d: sh_basis(d, self._sh_order), self._sh_order, fill_from_neighbours)
+                                     lambda d: sh_basis(d, self._sh_order), self._sh_order, fill_from_neighbours,
+                                     fine if f else None)
         if not grey:
             return out
         nsh = (self._sh_order + 1) ** 2        # channel-major moments, light-major peaks (source_moments)
@@ -370,12 +376,12 @@ says so).
     name = "dvr_zonal"
     default_tol, default_max_iter, methods = 1e-5, 500, ("auto", "fixed_point", "gmres")
 
-    def solve(self, gm, lights, phase):
+    def solve(self, gm, lights, phase, fine):
         from optical_models.solvers.zonal import solve_zonal
         if phase != "isotropic":     # delta-M at order 0 leaves a backward-peaked phase function (blinn) as it is
             warnings.warn("dvr_zonal: the zonal method (eq16) assumes isotropic scattering; the "
                           "multiple scattering of phase %r is treated as isotropic" % (phase,))
-        return solve_zonal(gm, lights, **self.settings)
+        return solve_zonal(gm, lights, fine=fine, **self.settings)
 
 
 class DiscreteOrdinates(GridSolverIntegrator):
@@ -386,6 +392,12 @@ class DiscreteOrdinates(GridSolverIntegrator):
      * - method
        - |string|
        - ``auto``, ``source_iteration`` or ``gmres`` (Default: ``auto``)
+     * - stop
+       - |string|
+       - Source iteration's convergence test: ``elementwise`` (the change below ``tol`` relative
+         to the radiance in every cell and direction) or ``max`` (below ``tol`` times the largest
+         radiance: near-empty cells, where it converges slowest, no longer set the sweep count)
+         (Default: ``elementwise``)
 """, 1e-4, 200, """\
 The transport equation (eq15) swept along the N(N+2) directions of the S_N set, in-scattering
 by the delta-M truncated phase function (order N/2); the collided radiance's spherical-harmonic
@@ -395,13 +407,17 @@ moments up to l = N/2 reach the gather. Ray effects at low order in thin media (
     orders, default_order, default_tol, default_max_iter = (2, 4, 6, 8, 12, 16), 4, 1e-4, 200
     methods = ("auto", "source_iteration", "gmres")
 
+    def __init__(self, props):
+        super().__init__(props)
+        self.settings["stop"] = read_choice(props, self.name, "stop", "elementwise", ("elementwise", "max"))
+
     def angular(self):
         # LQn integrates Y_lm·Y_l'm' up to l = N/2 exactly for N <= 8, to 4e-3 at N = 12, 16 (solvers/quadrature.py)
         return self.order // 2, self.order // 2
 
-    def solve(self, gm, lights, phase):
+    def solve(self, gm, lights, phase, fine):
         from optical_models.solvers.ordinates import solve_ordinates
-        return solve_ordinates(gm, lights, order=self.order, phase=phase, **self.settings)
+        return solve_ordinates(gm, lights, order=self.order, phase=phase, fine=fine, **self.settings)
 
 
 class SphericalHarmonics(GridSolverIntegrator):
@@ -422,9 +438,9 @@ Diffusion is poor in thin or strongly absorbing media and near boundaries.
     def angular(self):
         return self.order, self.order               # P1: delta-Eddington, l <= 1; SP3: f = g^4, l <= 3
 
-    def solve(self, gm, lights, phase):
+    def solve(self, gm, lights, phase, fine):
         from optical_models.solvers.harmonics import solve_pn
-        return solve_pn(gm, lights, order=self.order, phase=phase, **self.settings)
+        return solve_pn(gm, lights, order=self.order, phase=phase, fine=fine, **self.settings)
 
 
 def register():

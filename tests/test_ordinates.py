@@ -251,3 +251,23 @@ def test_auto_hands_over_to_gmres_where_the_probe_underestimates_rho():
     assert gm.converged and auto.converged and auto.method.endswith("gmres")
     ref = np.asarray(gm.scatter)
     assert np.abs(np.asarray(auto.scatter) - ref).max() < 1e-3 * ref.max()
+
+
+def test_max_stop_ends_sooner_where_cells_are_nearly_empty_and_keeps_its_bound():
+    # A dense 2³ core (tau 2 per voxel, albedo 0.9) in a near-vacuum 6³ grid (tau 1e-3): the elementwise
+    # test waits for the empty cells' radiance, which converges as slowly as the core's but from far
+    # below it; stop='max' ends when max|Δpsi| <= tol·max psi. Its error against a tight solve is at
+    # most Δ·rho/(1 - rho), rho the contraction of the sweeps ('auto' measures 0.61, from below: margin 2).
+    # Measured: 12 -> 8 sweeps, max error 0.0010 -> 0.0074 (bound 0.031).
+    sig = np.full((6, 6, 6), 1e-3, np.float32)
+    sig[2:4, 2:4, 2:4] = 2.0
+    m = grid.GridMedium(sig, 0.9, 0.0, (1.0, 1.0, 1.0))
+    ref = ordinates.solve_ordinates(m, LIGHT, order=2, tol=1e-6, method="gmres")
+    rho = float(ordinates.solve_ordinates(m, LIGHT, order=2, tol=1e-2).info["spectral_radius"])
+    runs = {stop: ordinates.solve_ordinates(m, LIGHT, order=2, tol=1e-2, method="source_iteration", stop=stop)
+            for stop in ordinates.STOPS}
+    assert runs["max"].iterations < runs["elementwise"].iterations
+    err = float(jnp.max(jnp.abs(runs["max"].radiance - ref.radiance)) / jnp.max(ref.radiance))
+    assert err <= 2 * 1e-2 * rho / (1 - rho)
+    with pytest.raises(InputError, match="'stop'"):
+        ordinates.solve_ordinates(m, LIGHT, order=2, stop="l2")

@@ -163,3 +163,28 @@ def test_flat_voxels_warn_and_form_factors_stay_non_negative():
     with pytest.warns(RuntimeWarning, match="aspect ratio"):
         s = zonal.solve_zonal(grid.GridMedium(np.full((8, 3, 3), 5.0, np.float32), 0.9, 0.0, sp), SUN)
     assert np.all(np.isfinite(np.asarray(s.g)))
+
+
+def test_first_collision_from_the_fine_grid_is_exact_where_the_coarse_walk_is_not():
+    # A 2x2x4 fine grid (unit cells) under a sun along -z: in the top coarse cell (fine z = 2, 3) only the
+    # x = 0 column holds extinction (2 per cell: optical depth 4), the bottom one (z = 0, 1) is uniform (1).
+    # Power scattered first, a·F·A·(1 - e^-tau) per column (exact: axis-aligned columns of uniform cells):
+    # top a·2·(1 - e^-4), bottom a·(2 e^-4 + 2)·(1 - e^-2). The coarse 1x1x2 grid's own walk sees the
+    # block average (extinction 1 in cells of size 2): a·4·(1 - e^-2) and a·4·e^-2·(1 - e^-2).
+    from optical_models.solvers import first_collision, harmonics, ordinates
+    a = 0.5
+    sig = np.zeros((4, 2, 2), np.float32)
+    sig[2:, :, 0], sig[:2] = 2.0, 1.0
+    fine = grid.GridMedium(sig, a, 0.0, SP)
+    coarse = fine.block_average(2)
+    exact = a * np.array([(2 * np.exp(-4) + 2) * (1 - np.exp(-2)), 2 * (1 - np.exp(-4))])     # [bottom, top]
+    walk = a * np.array([4 * np.exp(-2) * (1 - np.exp(-2)), 4 * (1 - np.exp(-2))])
+    cell = lambda field: np.asarray(a * coarse.sigma_t[..., 0] * field.fluence[..., 0]).ravel() * coarse.voxel_volume
+    np.testing.assert_allclose(cell(first_collision.lights(coarse, SUN, fine)), exact, rtol=1e-5)
+    np.testing.assert_allclose(cell(first_collision.lights(coarse, SUN)), walk, rtol=1e-5)
+    with warnings.catch_warnings():     # the solvers take it (zonal: the same one line, not compiled here)
+        warnings.simplefilter("ignore")
+        for s in (harmonics.solve_pn(coarse, SUN, fine=fine), ordinates.solve_ordinates(coarse, SUN, order=2, fine=fine)):
+            np.testing.assert_allclose(np.asarray(s.direct).ravel() * 4 * np.pi * coarse.voxel_volume, exact, rtol=1e-5)
+    with pytest.raises(InputError, match="integer multiple"):
+        first_collision.lights(coarse, SUN, grid.GridMedium(np.ones((4, 3, 2), np.float32), a, 0.0, SP))

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import grid
+from . import first_collision, grid
 
 Y00 = 0.5 / np.sqrt(np.pi)
 PEAK_LIGHTS = 4          # at most this many point/directional lights get the exact peak correction
@@ -97,10 +97,12 @@ def sh_polynomial(basis, l, normal):
     return mono(normal, jnp) @ jnp.asarray(coef, jnp.float32)
 
 
-def collided_moments(solution, real, lights, basis, order, fill):
+def collided_moments(solution, real, lights, basis, order, fill, real_fine=None):
     """(c_lm [z, y, x, C, (order+1)²] of the module docstring, peak [z, y, x, C, J]: phi'_d - phi_d
     of the J ``peak_lights``) for ``solution`` (a solve of the scaled medium) and the ``real``
-    (unscaled) GridMedium, None when the solve was not scaled (f = 0; then J = 0).
+    (unscaled) GridMedium, None when the solve was not scaled (f = 0; then J = 0); ``real_fine``: the
+    real medium on the finer grid the solve took its first-collision source from (phi_d then from it,
+    ``first_collision.lights``).
     ``basis(dirs [R, 3]) -> [R, (order+1)²]``; ``fill(values, valid)`` gives cells without
     scatterers their neighbours' values."""
     m = solution.medium
@@ -131,7 +133,7 @@ def collided_moments(solution, real, lights, basis, order, fill):
     if real is not None:                                               # scaled: the forward-peak light
         local, sky = grid.split_lights(lights)
         exact = len(peak_lights(lights)) > 0
-        for (d, phi_s), (_, phi_r) in zip(solution.direct_components, grid.direct_fluence(real, local).components):
+        for (d, phi_s), (_, phi_r) in zip(solution.direct_components, first_collision.lights(real, local, real_fine).components):
             if exact:
                 peaks.append((phi_s - phi_r).reshape(n, nc))
             else:
@@ -149,11 +151,11 @@ def collided_moments(solution, real, lights, basis, order, fill):
     return both[..., :nsh], both[..., nsh:]
 
 
-def source_moments(solution, real, lights, phase, basis, order, fill):
+def source_moments(solution, real, lights, phase, basis, order, fill, real_fine=None):
     """The gather's field [z, y, x, C·(order+1)² + C·J]: first g_l·c_lm (channel-major), then
     phi'_d - phi_d of the J ``peak_lights`` (light-major):
     S_ms(X, ω) = a·sigma_t·(Σ_k v[c·n_sh + k]·Y_k(ω) + Σ_j p(ω, ω_j)·v[C·n_sh + j·C + c])."""
-    c, peak = collided_moments(solution, real, lights, basis, order, fill)
+    c, peak = collided_moments(solution, real, lights, basis, order, fill, real_fine)
     g = grid.legendre_moments(phase, order)
     gl = np.concatenate([np.full(2 * l + 1, g[l]) for l in range(order + 1)])
     c = c * jnp.asarray(gl, jnp.float32)

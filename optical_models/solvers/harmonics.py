@@ -82,7 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from optical_models.errors import InputError
-from . import grid
+from . import first_collision, grid
 
 ORDERS = (1, 3)
 THIN_DEPTH = 2.0            # warn below this largest optical depth across the grid
@@ -392,7 +392,7 @@ def source_displacement(direct, sig_s, spacing, shape):
 
 
 def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=None, tol=1e-5,
-             max_iter=2000, sky_directions=64):
+             max_iter=2000, sky_directions=64, fine=None):
     """P1 (order=1) or SP3 (order=3) collided fluence; returns a grid.Solution (isotropic scatter;
     ``flux_ms`` the collided net flux, ``collided_flux``).
 
@@ -400,13 +400,17 @@ def solve_pn(medium, lights=None, *, order=1, phase="isotropic", sigma_t_floor=N
     moments g1..g3 (module docstring).  sigma_t_floor: the smallest extinction used in the
     diffusion coefficients (> 0, default ``default_floor``).  info: order, floor, moments,
     fluence_collided, and (concrete inputs only; the warnings too) floor_fraction, max_optical_depth.
+    fine: the same medium on f³ times the cells, from which the lights' first-collision source is taken
+    (``first_collision.lights``; default: this grid's own walk).
     """
     if order not in ORDERS:
         raise InputError("solve_pn: field 'order': %r is not 1 (P1) or 3 (SP3)" % (order,))
     grid.phase_eval(phase, jnp.zeros(1))                                        # validates the phase
     t0 = time.perf_counter()
     g = grid.legendre_moments(phase)
-    direct, phi_u = grid.uncollided_fluence(medium, lights, sky_directions)
+    local, sky = grid.split_lights(lights)
+    direct = first_collision.lights(medium, local, fine)
+    phi_u = direct.fluence if sky is None else direct.fluence + grid.sky_fluence(medium, sky, sky_directions)
     sig, alb = medium.sigma_t, medium.albedo
     emission = medium.emission * sig
     sig_s = alb * sig

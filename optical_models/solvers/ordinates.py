@@ -12,7 +12,9 @@ integrated analytically along its own rays, and only its first scattering enters
     q1_k = a·tau·Σ_light p̂(ω_k·d_light)·phi_light,   p̂ = p / Σ_k' w_k' p(ω_k'·d)  (energy exact).
 
 This is the standard mitigation of ray effects from small bright sources: the light's own
-shadowed beam never sees the quadrature.  What remains are ray effects of the *collided* source,
+shadowed beam never sees the quadrature.  With ``fine`` (the same medium on f³ times the cells:
+the integrators pass their 2x supersampled grid) phi_light is the scattering-weighted cell average
+of the finer grid's walk (``first_collision``), so each cell scatters the power it scatters there.  What remains are ray effects of the *collided* source,
 visible at low order (N <= 4) in optically thin media (max optical depth across the grid < 1),
 where the collided source stays concentrated near the light: ``solve_ordinates`` warns
 (RuntimeWarning) in that regime (``warn_ray_effects``).
@@ -43,9 +45,13 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
   no collided radiance enters the grid.
 * The fixed point psi = T(psi), T(psi) = Sweep(C·tau + q1 + a·tau·P psi), solved by
   ``method``:
-  - 'source_iteration': psi <- T(psi) by ``optimistix.fixed_point`` (stop when the change is below
-    tol relative to psi, elementwise).  The error shrinks by the spectral radius rho of
-    K = Sweep(a·tau·P ·) per sweep, rho -> 1 as albedo -> 1 in thick media.
+  - 'source_iteration': psi <- T(psi) by ``optimistix.fixed_point`` (``stop``: 'elementwise', stop when
+    the change is below tol relative to psi in every cell and direction; 'max', below tol·max psi).  The
+    error shrinks by the spectral radius rho of K = Sweep(a·tau·P ·) per sweep, rho -> 1 as albedo -> 1
+    in thick media.  The elementwise test waits for near-empty cells, whose radiance converges as slowly
+    from far below the rest: measured on the 32³ smoke of ``benchmarks.grid_solvers`` (S8, rho ~0.7),
+    tol 1e-2 takes 38 sweeps elementwise (moments 0.02% off a tol-1e-6 GMRES solve, relative L2) and 14
+    with 'max' (0.93%), tol 3e-3 'max' 23 (0.21%); on its HG cube 9, 6 (1.25%), 8 (0.35%).
   - 'gmres': Newton-Krylov, psi += (I - T')^-1 (T(psi) - psi) with restarted GMRES (``restart``),
     each matvec one linearised sweep.  T is affine except for the negative-flux fix-up, so one
     Newton step usually suffices; stop when max|T(psi) - psi| <= tol·max|T(psi)|, then one more
@@ -78,10 +84,11 @@ import numpy as np
 import optimistix as optx
 
 from optical_models.errors import InputError
-from . import grid, krylov, sweep
+from . import first_collision, grid, krylov, sweep
 from .quadrature import level_symmetric
 
 METHODS = ("auto", "source_iteration", "gmres")
+STOPS = ("elementwise", "max")
 PROBE = 4                  # source iterations that estimate the spectral radius for method='auto'
 WATCH = 16                 # method='auto': source iterations between two measurements of the contraction
 
@@ -240,12 +247,17 @@ def _max_optical_depth(medium):
 
 
 def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4, max_iter=200,
-                    method="auto", rho_switch=0.9, restart=30, warn_ray_effects=True, sky_directions=64):
+                    method="auto", rho_switch=0.9, restart=30, warn_ray_effects=True, sky_directions=64,
+                    stop="elementwise", fine=None):
     """Discrete-ordinates solve of a GridMedium (see the module docstring); returns a grid.Solution.
 
     order: N of the level-symmetric set (2, 4, 6, 8, 12, 16); phase: 'isotropic', ('hg', g) or 'blinn';
     method: 'auto', 'source_iteration' or 'gmres' (module docstring; rho_switch, restart);
     tol: relative change (source iteration) or relative residual (gmres) of the collided radiance;
+    stop: source iteration's test of that change, 'elementwise' (|Δpsi| <= tol·|psi| + 1e-3·tol·max psi
+    in every cell and direction) or 'max' (max|Δpsi| <= tol·max psi, psi of the first sweep);
+    fine: the same medium on f³ times the cells, from which the lights' first-collision source is taken
+    (``first_collision.lights``; default: this grid's own walk);
     max_iter: the most sweeps + matvecs (non-convergence is reported: converged=False and a
     RuntimeWarning).
     Ray effects: with order <= 4 and a grid whose largest optical depth along an axis is < 1 the
@@ -254,6 +266,8 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     if method not in METHODS:
         raise InputError("solve_ordinates: field 'method': %r is not 'auto', 'source_iteration' or 'gmres'"
                          % (method,))
+    if stop not in STOPS:
+        raise InputError("solve_ordinates: field 'stop': %r is not 'elementwise' or 'max'" % (stop,))
     t0 = time.perf_counter()
     dirs, wts = level_symmetric(order)
     grid.phase_eval(phase, jnp.zeros(1))                             # validates the phase
@@ -269,7 +283,7 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     scat = (medium.albedo * medium.sigma_t).reshape(n, nc)
     emission = medium.emission * medium.sigma_t
     local, sky = grid.split_lights(lights)
-    direct = grid.direct_fluence(medium, local)
+    direct = first_collision.lights(medium, local, fine)
     wj = jnp.asarray(wts, jnp.float32)
     phi_sky = jnp.zeros((n, nc), jnp.float32)
     q1_sky, sky_rad = 0.0, 0.0
@@ -304,7 +318,8 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
         probe = max(0, min(PROBE, max_iter - 1))
         psi, rho = _probe(dims, cst, psi, probe)
         method = "source_iteration" if probe < 2 or (grid.concrete(rho) and float(rho) < rho_switch) else "gmres"
-    solver = optx.FixedPointIteration(rtol=tol, atol=tol * 1e-3 * scale)
+    solver = optx.FixedPointIteration(rtol=tol, atol=tol * 1e-3 * scale) if stop == "elementwise" else \
+        optx.FixedPointIteration(rtol=0.0, atol=tol * scale)
     adj = optx.ImplicitAdjoint(linear_solver=krylov.Krylov(tol, restart, max_iter))
     steps = probe
     if method == "source_iteration":

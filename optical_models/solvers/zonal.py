@@ -65,7 +65,7 @@ import numpy as np
 import optimistix as optx
 
 from optical_models.errors import InputError
-from . import grid, krylov
+from . import first_collision, grid, krylov
 from .harmonics import source_displacement
 from .zonal_factors import far_pair, near_class, near_form_factor, self_collision
 
@@ -317,7 +317,7 @@ def _operator(sigma, esc, spacing, far_field, block):
 
 
 def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", far_field="auto",
-                block=2, sky_directions=64, rho_switch=0.9, balance=True, centroid=True):
+                block=2, sky_directions=64, rho_switch=0.9, balance=True, centroid=True, fine=None):
     """Solve eq16 per channel; returns a grid.Solution (isotropic: scatter = g - C·tau).
 
     method: 'auto' (fixed point while the spectral radius of a·F < rho_switch, else GMRES),
@@ -327,6 +327,8 @@ def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", f
     keeps the raw form factors.  centroid: the lights' first-collision source at its centroid in each
     voxel (``dipole_transfer``); False takes it uniform in the voxel.  Solution.info: 'balance_iterations', 'balance_max_deviation'
     (max |d - 1|: how far the raw form factors were from conservative), per channel.
+    fine: the same medium on f³ times the cells, from which the lights' first-collision source is taken
+    (``first_collision.lights``; default: this grid's own walk).
     """
     if method not in ("auto", "fixed_point", "gmres"):
         raise InputError("solve_zonal: method %r is not 'auto', 'fixed_point' or 'gmres'" % (method,))
@@ -344,7 +346,7 @@ def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", f
     if far_field == "auto":
         far_field = "dense" if n <= DENSE_MAX else "clustered"
     local, sky = grid.split_lights(lights)
-    direct = grid.direct_fluence(medium, local)
+    direct = first_collision.lights(medium, local, fine)
     phi = direct.fluence
     if balance or sky is not None:
         esc = grid.escape_probability(medium, sky_directions)

@@ -119,16 +119,6 @@ def sky_fluence(medium, sky, n_dirs=64):
     return 4 * np.pi * per_channel(sky.radiance, medium.channels, "radiance") * escape_probability(medium, n_dirs)
 
 
-def uncollided_fluence(medium, lights, sky_directions=64):
-    """(DirectField of the point/directional lights, their shadowed fluence plus the sky's)."""
-    local, sky = split_lights(lights)
-    direct = direct_fluence(medium, local)
-    phi = direct.fluence
-    if sky is not None:
-        phi = phi + sky_fluence(medium, sky, sky_directions)
-    return direct, phi
-
-
 def first_collision_slopes(phi, shape):
     """Decay of the uncollided fluence phi [z, y, x, C] per cell along each axis, -Δ_a ∂ln phi/∂x_a
     [3 (x, y, z), N, C] (central differences of ln phi between neighbour cells, one-sided at the grid's
