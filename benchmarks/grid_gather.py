@@ -15,9 +15,11 @@ grid render / median single-scatter render of the same scene, by wall time (``ra
 the process's CPU time (``cpu_ratio``: Python's tracing and Dr.Jit's worker threads; less
 disturbed by other processes on a shared machine than wall time).
 
-Profile per configuration (Dr.Jit kernel history of one warm render): kernels launched, the
+Profile per configuration (Dr.Jit kernel history of ``PROFILE_RENDERS`` warm renders, medians):
+kernels launched, all history entries (kernels, memsets and the copies of read-backs), the
 largest kernel's IR operation count (static: the per-segment work outside the step loop counts
-as much as the per-step work inside it), texture channels (stored), the packets the stochastic
+as much as the per-step work inside it) and its execution time (``render_kernel_ms``: the march
+itself, without the Python trace before it), texture channels (stored), the packets the stochastic
 lookup fetches per texel (``grid_gather.packets``) and texels fetched per lookup. noise_rel_l2: each
 image's noise at ``--spp`` (relative L2 difference of the last two rounds' images over sqrt 2);
 added_noise = sqrt(noise_stochastic² - noise_trilinear²), the noise the stochastic lookup adds.
@@ -47,17 +49,23 @@ def scene(albedo, size):
     return grid_solvers.cube_scene(size, 1.5, {"type": "hg", "g": 0.5}, value)
 
 
+PROFILE_RENDERS = 5
+
+
 def kernels(render):
-    """(kernels launched, largest operation count) of one warm render."""
+    """{launched, entries, max_ops, render_kernel_ms} of one warm render (Dr.Jit kernel history)."""
     import drjit as dr
     dr.kernel_history()                                  # drain
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         render()
-        hist = [h for h in dr.kernel_history() if "operation_count" in h]
+        hist = dr.kernel_history()
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
-    return len(hist), max((int(h["operation_count"]) for h in hist), default=0)
+    jit = [h for h in hist if "operation_count" in h]
+    big = max(jit, key=lambda h: h["execution_time"])
+    return {"launched": len(jit), "entries": len(hist), "max_ops": max(int(h["operation_count"]) for h in jit),
+            "render_kernel_ms": float(big["execution_time"])}
 
 
 def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
@@ -89,9 +97,9 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
                 cpu[k].append(c)
                 images[k] = images[k][-1:] + [img]
         prof = {}
-        for k in times:
+        for k in times:      # one kind at a time: switching the gather rebuilds the march (not profiled)
             render(k, 99)
-            prof[k] = kernels(lambda: render(k, 99))
+            prof[k] = [kernels(lambda: render(k, 100 + r)) for r in range(PROFILE_RENDERS)]
     med = {k: float(np.median(v)) for k, v in times.items()}
     med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
     channels = int(integ.radiance.shape[-1])
@@ -101,14 +109,18 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
            "cpu_s": cpu, "median_cpu_s": med_cpu,
            "ratio": {g: med[g] / med["single_scatter"] for g in GATHERS},
            "cpu_ratio": {g: med_cpu[g] / med_cpu["single_scatter"] for g in GATHERS},
-           "kernels": {k: {"launched": n, "max_ops": ops} for k, (n, ops) in prof.items()},
+           "kernels": {k: {f: float(np.median([p[f] for p in v])) for f in v[0]} for k, v in prof.items()},
+           "kernel_ratio": {g: float(np.median([p["render_kernel_ms"] for p in prof[g]]) /
+                                     np.median([p["render_kernel_ms"] for p in prof["single_scatter"]]))
+                            for g in GATHERS},
            "texels_per_lookup": {"stochastic": 1, "trilinear": 8},
            "noise_rel_l2": {k: bench.rel_l2(*v) / np.sqrt(2) for k, v in images.items()}}
     row["added_noise"] = float(np.sqrt(max(row["noise_rel_l2"]["stochastic"] ** 2 - row["noise_rel_l2"]["trilinear"] ** 2, 0)))
-    log("%-5s %-4s solve %6.1f s  ss %.3f s  stochastic %.3f s (x%.2f, cpu x%.2f)  trilinear %.3f s (x%.2f, "
-        "cpu x%.2f)  channels %d -> %s  ops %d / %d / %d  noise %.4f" % (
+    log("%-5s %-4s solve %6.1f s  ss %.3f s  stochastic %.3f s (x%.2f, cpu x%.2f, kernel x%.2f)  trilinear %.3f s "
+        "(x%.2f, cpu x%.2f)  channels %d -> %s  ops %d / %d / %d  noise %.4f" % (
             label, albedo_name, row["solve_s"], med["single_scatter"], med["stochastic"], row["ratio"]["stochastic"],
-            row["cpu_ratio"]["stochastic"], med["trilinear"], row["ratio"]["trilinear"], row["cpu_ratio"]["trilinear"],
+            row["cpu_ratio"]["stochastic"], row["kernel_ratio"]["stochastic"], med["trilinear"],
+            row["ratio"]["trilinear"], row["cpu_ratio"]["trilinear"],
             channels, "+".join(map(str, row["packets"])), *(row["kernels"][k]["max_ops"] for k in times),
             row["added_noise"]))
     dr.flush_kernel_cache()
