@@ -90,7 +90,7 @@ class Counted:
             setattr(self.cls, name, fn)
 
 
-def render_seconds(mi, dr, scene, keys, sensors, wavefront, repeats=3):
+def render_seconds(mi, dr, scene, keys, sensors, wavefront, repeats=7):
     """Median seconds of one primal render of all the views (fresh values each time: no cache)."""
     from optical_models.fitting.bridge import SceneRenderer
     r = SceneRenderer(scene, keys, sensors, spp=SPP, wavefront=wavefront)
@@ -106,7 +106,7 @@ def render_seconds(mi, dr, scene, keys, sensors, wavefront, repeats=3):
     return float(np.median(ts))
 
 
-def linearise_seconds(mi, dr, scene, keys, sensors, repeats=3):
+def linearise_seconds(mi, dr, scene, keys, sensors, repeats=7):
     """Median seconds of one one-pass linearisation (images and the dense Jacobian) of all the
     views, or None where it does not apply."""
     from optical_models.fitting.bridge import SceneRenderer

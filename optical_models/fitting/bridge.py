@@ -19,8 +19,10 @@ Both are exposed to JAX as one linear map through ``jax.custom_jvp`` and
 transposes it into J^T w when it needs reverse mode), so ``jax.grad``,
 ``jax.linearize`` and lineax's matrix-free operators (LBFGS, Adam and
 Levenberg-Marquardt with normal-equations CG) all work on the same function.
-For a few unknowns ``jax_function(dense=True)`` renders the whole Jacobian
-(one forward-mode render per unknown) at each linearisation instead.
+For a few unknowns ``jax_function(dense=True)`` renders the whole Jacobian at each
+linearisation instead (``linearise``): for a transfer function's tau and emission under the
+deterministic rungs in the same march as the images (``optical_models.fitting.tf_jacobian``),
+otherwise one forward-mode render per unknown.
 
 One wavefront (``optical_models.fitting.wavefront``): for the deterministic ray
 marchers the rays of all N views are marched in one launch (traced once, not N

@@ -7,6 +7,8 @@ the project's ray marchers this module does the same work as one launch of all N
 and keeps the per-ray radiance L of the last primal at (x, seed) as the ``state_in`` of the
 derivative passes there, so CG's iterations and a dense Jacobian's columns march once, not twice.
 The images are the per-view renders' own (same rays, same sums up to float rounding): tests/test_fit_gn.py.
+``linearise`` marches once with the march's probe (``fitting.tf_jacobian``) for the images and the
+whole dense Jacobian of a transfer function's tau and emission.
 
 Measured (benchmarks/fit_gn.py, neghip TF, 8 views at 32², 4 spp): a primal render of all views
 0.53 s per view -> 0.13-0.2 s in one launch, J v 1.3 -> 0.15-0.2 s, J^T w 2.3 -> 0.22-0.3 s.
