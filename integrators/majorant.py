@@ -8,9 +8,9 @@ cells with a 3D digital differential analyser and samples free flights
 piecewise: t with  -ln(1-u) = integral_0^t mu(s) ds.
 
 Homogeneous media get one unbounded cell (no DDA steps) and are flagged, so that
-the trackers use closed forms there (exp(-tau·l); a grey tau's free flights sampled
-exactly). Tables of every medium of a scene are concatenated so that the traversal
-is generic over the per-lane medium index (1-based; 0 is vacuum).
+the trackers use closed forms there (exp(-tau·l); free flights sampled exactly).
+Tables of every medium of a scene are concatenated so that the traversal is
+generic over the per-lane medium index (1-based; 0 is vacuum).
 """
 import warnings
 
@@ -150,15 +150,13 @@ def medium_grid(scene, medium, cells, boundary_bbox):
 
 class MajorantTables:
     """Per-medium grid parameters gathered by medium index inside the kernel; ``homogeneous``
-    and ``grey`` (homogeneous with equal channels) flag the closed-form media; ``tracked`` / ``closed_form``
-    (``tracked_flights`` / ``exact_flights``): some medium is not / is homogeneous (grey)."""
+    flags the closed-form media; ``tracked`` / ``closed_form``: some medium is not / is homogeneous."""
 
     def __init__(self, entries):
         bmin, bext, res, off, unb, data, low = [[0.0] * 3], [[1.0] * 3], [[1] * 3], [0], [True], [0.0], [0.0]
-        homogeneous, grey = [False], [False]
-        for bbox, r, grid, lgrid, hom, gr in entries:
+        homogeneous = [False]
+        for bbox, r, grid, lgrid, hom in entries:
             homogeneous.append(hom)
-            grey.append(gr)
             unbounded = bbox is None
             bmin.append([0.0] * 3 if unbounded else list(bbox.min))
             bext.append([1.0] * 3 if unbounded else [max(e, 1e-30) for e in bbox.extents()])
@@ -176,9 +174,7 @@ class MajorantTables:
         self.data = mi.Float(t(data, np.float32))
         self.low = mi.Float(t(low, np.float32))
         self.homogeneous = mi.Bool(t(homogeneous))
-        self.grey = mi.Bool(t(grey))
         self.tracked, self.closed_form = not all(homogeneous[1:]), any(homogeneous[1:])
-        self.tracked_flights, self.exact_flights = not all(grey[1:]), any(grey[1:])
 
 
 def dda_start(tab, idx, o, d, t0, active):

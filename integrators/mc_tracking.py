@@ -3,7 +3,8 @@
 Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majorant``):
 
 * ``free_flight``: delta tracking to the next real scattering (exact sampling in a
-  homogeneous grey medium), with history-aware spectral tracking for RGB extinction
+  homogeneous medium: ``exact_distance``, spectral MIS over the channels for RGB tau),
+  with history-aware spectral tracking for RGB extinction
   (one grey majorant mu >= max_channel tau):
   at every tentative collision the emission C·tau/mu is scored, then a real or a
   null collision is chosen with P_r = mean(beta·tau)/mean(beta·mu), P_n = 1 - P_r
@@ -51,9 +52,7 @@ class Media:
             bbox, res, grid, low = medium_grid(scene, m, cells, box)
             if bbox is None and bounded:   # homogeneous inside boundary shapes: clip to them
                 bbox = mi.ScalarBoundingBox3f(box.min - 1e-4 * box.extents(), box.max + 1e-4 * box.extents())
-            homogeneous = m.is_homogeneous()
-            entries.append((bbox, res, grid * (1 + margin), low, homogeneous,
-                            homogeneous and float(low.min()) >= float(grid.max())))
+            entries.append((bbox, res, grid * (1 + margin), low, m.is_homogeneous()))
         self.tables = MajorantTables(entries)
 
     def phase(self, med):
@@ -70,38 +69,62 @@ def medium_interaction(p, d, t):
     return mei
 
 
-def grey_distance(M, sampler, o, d, med, active):
-    """(grey, t_col, maxt): lanes in a homogeneous medium of grey tau, their exact collision
-    distance t0 + s, s = -ln(1-u)/tau (inf elsewhere), drawn before the scene is intersected, and
-    how far that intersection must look: t_col where it lies inside the medium's box, so that the
-    BVH query stops there (volpath's ray.maxt), else inf."""
+def _channel_mean(q, x):
+    """sum_c q_c·x_c: the pdf of spectral MIS over the channels chosen with probabilities q."""
+    return dr.sum(q * x) if dr.size_v(mi.Spectrum) > 1 else x[0]
+
+
+def channel_probabilities(beta):
+    """Probability of each channel for a homogeneous medium's free flight: beta_c / sum(beta)
+    (history-aware, volpathmis' spectral MIS; uniform where beta is 0)."""
+    b = dr.detach(mi.Spectrum(beta))
+    total = dr.sum(b)
+    return dr.select(total > 0, b / dr.select(total > 0, total, 1.0), 1.0 / dr.size_v(mi.Spectrum))
+
+
+def exact_distance(M, sampler, o, d, med, beta, active):
+    """(exact, t_col, maxt): lanes in a homogeneous medium, their collision distance t0 + s drawn
+    exactly before the scene is intersected (s = -ln(1-u)/tau_c of a channel c chosen with
+    ``channel_probabilities``; inf where that tau_c is 0 or elsewhere), and how far that
+    intersection must look: t_col where it lies inside the medium's box, so that the BVH query
+    stops there (volpath's ray.maxt), else inf."""
     tab = M.tables
-    grey = mi.Bool(False)
+    exact = mi.Bool(False)
     t_col = maxt = mi.Float(dr.inf)
-    if tab.exact_flights:
-        grey = mi.Bool(active) & (med != 0) & dr.gather(mi.Bool, tab.grey, med, active)
-        grey, t0, t1 = dda_clip(tab, med, o, d, dr.inf, grey)
+    if tab.closed_form:
+        exact = mi.Bool(active) & (med != 0) & dr.gather(mi.Bool, tab.homogeneous, med, active)
+        exact, t0, t1 = dda_clip(tab, med, o, d, dr.inf, exact)
         with dr.suspend_grad():
-            sigma_t, _, _ = M.lanes.properties(med, o + d * t0, grey)
+            sigma_t, _, _ = M.lanes.properties(med, o + d * t0, exact)
         mu = sigma_t[0]
-        s = -dr.log(1 - sampler.next_1d(grey)) / dr.select(mu > 0, mu, 1.0)
-        t_col = dr.select(grey & (mu > 0), t0 + s, dr.inf)
+        if dr.size_v(mi.Spectrum) > 1:
+            q = channel_probabilities(beta)
+            u, cdf = sampler.next_1d(exact), mi.Float(0.0)
+            for c in range(1, dr.size_v(mi.Spectrum)):
+                cdf += q[c - 1]
+                mu = dr.select(u >= cdf, sigma_t[c], mu)
+        s = -dr.log(1 - sampler.next_1d(exact)) / dr.select(mu > 0, mu, 1.0)
+        t_col = dr.select(exact & (mu > 0), t0 + s, dr.inf)
         maxt = dr.select(t_col < t1, t_col, dr.inf)
-    return grey, t_col, maxt
+    return exact, t_col, maxt
 
 
-def _grey_flight(M, o, d, t0, t_col, t1, med, beta, L, δL, active, mode):
-    """Free flight in a homogeneous medium of grey tau, sampled exactly (``grey_distance``: t_col).
-    A collision before t1 scores the emission C and scatters with weight albedo (the path ends
-    where the albedo is 0); past t1 the weight is 1. In the derivative modes the ratios
-    tau·T(s)/pdf(s) and T(l)/P(s > l) (value 1) are re-evaluated attached."""
+def _exact_flight(M, o, d, t0, t_col, t1, med, beta, L, δL, active, mode):
+    """Free flight in a homogeneous medium, sampled exactly (``exact_distance``: t_col) with the
+    one-sample MIS pdf over the channels, p(s) = sum_c q_c·tau_c·T_c(s) (P(s > l) = sum_c q_c·T_c(l)):
+    a collision before t1 scores the emission C·tau·T(s)/p(s) and scatters with weight
+    albedo·tau·T(s)/p(s) (the path ends where the albedo is 0); past t1 the weight is
+    T(l)/P(s > l) (1 for a grey tau). So the mean of beta never grows (q is beta's share).
+    In the derivative modes these ratios are re-evaluated attached."""
     is_primal = mode == dr.ADMode.Primal
+    q = channel_probabilities(beta)
     with dr.resume_grad(when=not is_primal):
         sigma_t, albedo, emission = M.lanes.properties(med, o + d * t0, active)
         col = active & (t_col < t1)
         s = dr.select(col, t_col, t1) - t0
         ratio = dr.select(col, sigma_t, 1.0) * dr.exp(-sigma_t * s)
-        ratio = ratio / dr.detach(dr.select(ratio > 0, ratio, 1.0))
+        pdf = dr.detach(_channel_mean(q, ratio))
+        ratio = ratio / dr.select(pdf > 0, pdf, 1.0)
         contrib = dr.select(col, beta * emission * ratio, 0.0)
         w = dr.select(col, albedo, 1.0) * ratio
         L = mi.Spectrum(L) + dr.detach(contrib if is_primal else -contrib)
@@ -116,7 +139,7 @@ def _grey_flight(M, o, d, t0, t_col, t1, med, beta, L, δL, active, mode):
 @dr.syntax
 def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode, flight):
     """Delta tracking along o + t·d, t < t_max, in each lane's medium ``med`` (``flight``: what
-    ``grey_distance`` drew before the intersection that gave t_max).
+    ``exact_distance`` drew before the intersection that gave t_max).
 
     Returns (t, scattered, absorbed, beta, L): the real-scattering distance where
     ``scattered``, ``absorbed`` where the path ended in the medium; the emission of
@@ -126,11 +149,11 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode, flight
     ff, t, t1 = dda_clip(tab, med, o, d, t_max, mi.Bool(active) & (med != 0))
     scattered, absorbed = mi.Bool(False), mi.Bool(False)
     beta, L = mi.Spectrum(beta), mi.Spectrum(L)
-    if dr.hint(tab.exact_flights, mode="scalar"):
-        grey = ff & flight[0]
-        t, scattered, absorbed, beta, L = _grey_flight(M, o, d, t, flight[1], t1, med, beta, L, δL, grey, mode)
-        ff &= ~grey
-    if dr.hint(tab.tracked_flights, mode="scalar"):
+    if dr.hint(tab.closed_form, mode="scalar"):
+        exact = ff & flight[0]
+        t, scattered, absorbed, beta, L = _exact_flight(M, o, d, t, flight[1], t1, med, beta, L, δL, exact, mode)
+        ff &= ~exact
+    if dr.hint(tab.tracked, mode="scalar"):
         cell, t_next = dda_start(tab, med, o, d, t, ff)
         tau = -dr.log(1 - sampler.next_1d(ff))
         while ff:

@@ -61,6 +61,12 @@ def pure_null(null, delta, smooth):
     return null & ~delta & ~smooth
 
 
+def passes_straight(bsdf, hit):
+    """Where a hit BSDF is a pure null boundary (``pure_null``)."""
+    hit = mi.Bool(hit)
+    return hit & pure_null(*_flags(bsdf, hit))
+
+
 def only_pure_null(scene):
     """Whether every shape of the scene is a pure null boundary (e.g. a medium's bbox shape)."""
     return all(dr.all(pure_null(*_flags(shape.bsdf(), mi.Bool(True)))) for shape in scene.shapes())

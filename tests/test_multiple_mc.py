@@ -82,6 +82,22 @@ def test_camera_inside_and_two_media():
     assert np.abs(z_tests(ours, ref)).max() < Z_CRIT
 
 
+@pytest.mark.parametrize("nee_samples", [1, 3])
+def test_homogeneous_rgb_vs_volpathmis(nee_samples):
+    """Homogeneous RGB extinction (2, 0.5, 6), albedo (0.9, 0.5, 0.99): free flights sampled exactly
+    (one channel chosen by the throughput's share, the MIS pdf over the channels); 3 stratified
+    emitter samples at the first vertex with MIS weights for 3. Against volpathmis (volpath's
+    chromatic tracking is heavy-tailed here, Mitsuba #1846: at 8 x 256 spp its green and blue
+    image means were 8% and 9% low, beside ours and volpathmis within 0.5%)."""
+    med = {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": [0.2, 0.05, 0.6]}, "scale": 10.0,
+           "albedo": {"type": "rgb", "value": [0.9, 0.5, 0.99]}, "phase": {"type": "hg", "g": 0.3}}
+    scene = mc_scene(med)
+    integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1, "nee_samples": nee_samples})
+    ours = mc_batches(scene, integ, 32, 4, 500)
+    ref = mc_batches(scene, mi.load_dict({"type": "volpathmis", "max_depth": -1}), 128, 4, 600)
+    assert np.abs(z_tests(ours, ref)).max() < Z_CRIT
+
+
 def test_stability_dense_conservative():
     """albedo 1, tau = 200 across: finishes (Russian roulette), no NaN, bounded by the sky."""
     scene = mc_scene({"type": "homogeneous", "sigma_t": 100.0, "albedo": 1.0}, size=8, sky=1.0, sun=0.0)

@@ -79,13 +79,15 @@ def _scalar_ad_fd(scene, integ, suffix, h, seeds, spp):
     return np.array(ad), np.array(fd)
 
 
-@pytest.mark.parametrize("medium", ["homogeneous", "grid"])
+@pytest.mark.parametrize("medium", ["homogeneous", "homogeneous_rgb", "grid"])
 def test_extinction_gradient_with_surfaces(medium):
     """d(mean image)/d(sigma_t) in a scene with a floor, a rough-plastic wall and an area light (the
     medium shadows them and scatters their light): path-replay AD against central differences
     (h = 0.15, the majorant re-derived at each FD point), two-sample z-test over 12 seeds at Z_CRIT."""
-    if medium == "homogeneous":
+    if medium.startswith("homogeneous"):      # rgb: flights sampled exactly with spectral MIS
         med = {"type": "homogeneous", "sigma_t": 1.2, "albedo": 0.8}
+        if medium == "homogeneous_rgb":                                # tau = (1.2, 0.6, 1.6)
+            med.update(sigma_t={"type": "rgb", "value": [0.6, 0.3, 0.8]}, scale=2.0)
         suffix, integ_params = "sigma_t.value.value", {}
     else:
         rng = np.random.default_rng(21)
@@ -94,7 +96,7 @@ def test_extinction_gradient_with_surfaces(medium):
         suffix, integ_params = "sigma_t.data", {"majorant_resolution": 1}
     scene = _surface_scene(med)
     integ = mi.load_dict(dict({"type": "dvr_multiple_mc", "max_depth": 6}, **integ_params))
-    if medium == "homogeneous":
+    if medium.startswith("homogeneous"):
         ad, fd = _scalar_ad_fd(scene, integ, suffix, 0.15, range(12), 64)
     else:
         v = np.ones((4, 4, 4, 1), np.float32)
@@ -112,7 +114,8 @@ def test_deterministic_per_seed():
 
 
 @pytest.mark.parametrize("field,value", [("max_depth", -5), ("rr_depth", -3), ("rr_depth", 0),
-                                         ("majorant_resolution", 0), ("majorant_margin", -0.1)])
+                                         ("majorant_resolution", 0), ("majorant_margin", -0.1),
+                                         ("nee_samples", -1)])
 def test_bad_parameters_refused_in_one_line(field, value):
     with pytest.raises(Exception) as e:
         mi.load_dict({"type": "dvr_multiple_mc", field: value})
