@@ -13,7 +13,8 @@ corners), ``--rounds`` rounds of warm renders are timed side by side in this one
 the first render of each compiled and excluded) and the medians compared: ratio = median
 grid render / median single-scatter render of the same scene, by wall time (``ratio``) and by
 the process's CPU time (``cpu_ratio``: Python's tracing and Dr.Jit's worker threads; less
-disturbed by other processes on a shared machine than wall time).
+disturbed by other processes on a shared machine than wall time); ``paired_ratio`` and
+``paired_cpu_ratio``: the median of the per-round ratios with its 5-95% bootstrap interval.
 
 Profile per configuration (Dr.Jit kernel history of ``PROFILE_RENDERS`` warm renders, medians):
 kernels launched, all history entries (kernels, memsets and the copies of read-backs), the
@@ -49,7 +50,7 @@ def scene(albedo, size):
     return grid_solvers.cube_scene(size, 1.5, {"type": "hg", "g": 0.5}, value)
 
 
-PROFILE_RENDERS = 5
+PROFILE_RENDERS = 9
 
 
 def kernels(render):
@@ -66,6 +67,14 @@ def kernels(render):
     big = max(jit, key=lambda h: h["execution_time"])
     return {"launched": len(jit), "entries": len(hist), "max_ops": max(int(h["operation_count"]) for h in jit),
             "render_kernel_ms": float(big["execution_time"])}
+
+
+def paired(times, kind):
+    """Median over rounds of each round's time over single scattering's in the same round (load drift
+    between rounds cancels) and the 5-95% bootstrap interval of that median (2000 resamples, seed 0)."""
+    r = np.asarray(times[kind]) / np.asarray(times["single_scatter"])
+    boot = np.median(np.random.default_rng(0).choice(r, (2000, len(r))), axis=1)
+    return {"median": float(np.median(r)), "p5": float(np.percentile(boot, 5)), "p95": float(np.percentile(boot, 95))}
 
 
 def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
@@ -96,10 +105,11 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
                 times[k].append(t)
                 cpu[k].append(c)
                 images[k] = images[k][-1:] + [img]
-        prof = {}
-        for k in times:      # one kind at a time: switching the gather rebuilds the march (not profiled)
-            render(k, 99)
-            prof[k] = [kernels(lambda: render(k, 100 + r)) for r in range(PROFILE_RENDERS)]
+        prof = {k: [] for k in times}
+        for r in range(PROFILE_RENDERS):        # interleaved as the rounds
+            for k in times:
+                render(k, 99)                   # (a gather switch rebuilds the march here, not profiled)
+                prof[k].append(kernels(lambda: render(k, 100 + r)))
     med = {k: float(np.median(v)) for k, v in times.items()}
     med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
     channels = int(integ.radiance.shape[-1])
@@ -109,6 +119,8 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
            "cpu_s": cpu, "median_cpu_s": med_cpu,
            "ratio": {g: med[g] / med["single_scatter"] for g in GATHERS},
            "cpu_ratio": {g: med_cpu[g] / med_cpu["single_scatter"] for g in GATHERS},
+           "paired_ratio": {g: paired(times, g) for g in GATHERS},
+           "paired_cpu_ratio": {g: paired(cpu, g) for g in GATHERS},
            "kernels": {k: {f: float(np.median([p[f] for p in v])) for f in v[0]} for k, v in prof.items()},
            "kernel_ratio": {g: float(np.median([p["render_kernel_ms"] for p in prof[g]]) /
                                      np.median([p["render_kernel_ms"] for p in prof["single_scatter"]]))
