@@ -31,7 +31,11 @@ The images and the Jacobian are then developed as the renders (the box filter's 
 samples), and the fit's positivity map x = f(z) is JAX's chain rule on top. It applies
 (``TFJacobian.applies``) where the bridge's one wavefront does (the deterministic rungs, null
 shapes, box filters), in RGB, to the ``transfer_function.tau`` / ``.emission`` of the scene's one
-``dvr`` medium in field form with at most ``transfer.SELECT_CHAIN`` points. Anything else (other
+``dvr`` medium in field form with at most ``transfer.SELECT_CHAIN`` points. The probe reads the medium
+itself (``TFJacobian.properties``: the field texture from the medium's ``field.data``, its box, scale
+and TF, the ops of ``DVRMedium.eval_optical``), so its images are the plain render's bit for bit on
+LLVM; on CUDA it uses the hardware texture path as the medium does by default (``accel=true``: a
+medium built with ``accel=false`` would differ by the hardware's interpolation rounding). Anything else (other
 keys, several media, scattering or jittered models, workers) keeps the Jacobian of one J v per
 unknown (``SceneRenderer.jacobian``), and matrix-free CG above ``fit.LM_DENSE_MAX`` unknowns.
 """
