@@ -36,9 +36,9 @@ def add_fit_parser(subparsers):
                         "points, the emission solved linearly; no good start needed) for --fit tf.tau "
                         "tf.emission under dvr_emission_absorption, adam for Monte Carlo models, lm for few "
                         "unknowns, else lbfgs")
-    f.add_argument("--lm-solver", choices=LM_SOLVERS, help="Levenberg-Marquardt's linear solve: qr (dense "
-                                                           "Jacobian) or cg (matrix-free); default qr up to "
-                                                           "%d unknowns" % LM_DENSE_MAX)
+    f.add_argument("--lm-solver", choices=LM_SOLVERS, help="Levenberg-Marquardt's linear solve: cholesky or "
+                                                           "qr (dense Jacobian) or cg (matrix-free); default "
+                                                           "cholesky up to %d unknowns, else cg" % LM_DENSE_MAX)
     f.add_argument("--parameterisation", choices=PARAMETERISATIONS, default="log")
     f.add_argument("--loss", choices=LOSSES, default="l2")
     f.add_argument("--coarse-to-fine", type=count, nargs="+", metavar="RES", help="grid resolutions fitted first")
