@@ -88,3 +88,28 @@ def test_tf_optimiser_is_refused_where_it_does_not_apply():
     with pytest.raises(InputError, match="optimiser 'tf'"):
         F.fit(scene, targets, sensors, params={"tf.tau": None, "tf.emission": None}, optimiser="tf",
               loss="l1", progress=False)
+
+
+def test_one_pass_columns_give_the_same_fit_as_renders_and_jvps(monkeypatch):
+    """The emission basis and Kaufman's Jacobian from one march each (``SceneRenderer.columns``,
+    the one-pass Jacobian of ``fitting.tf_jacobian``) against today's path of m + 1 renders and
+    1 + m J v (``SceneRenderer.ONE_PASS = False``): the same fit. Measured at the commit that added
+    this test, from test_generic_start's start (4 views at 16², 1 spp): the same 16 evaluations over
+    the same levels, every loss within 3.7e-9 of the initial loss (relative 8.6e-7 down to 1e-6 of
+    it), 132 view renders against 448; the bounds are 1e-7 and 1e-4."""
+    from optical_models.fitting.bridge import SceneRenderer
+    vol = tiny_volume()
+    sensors = V.orbit_sensors(vol, V.orbit_views(4), SIZE, SIZE, 1)
+    targets = list(V.render_views(scene_of(vol), sensors))
+    runs = {}
+    for one_pass in (True, False):
+        monkeypatch.setattr(SceneRenderer, "ONE_PASS", one_pass)
+        r = F.fit(scene_of(vol), targets, sensors, params={"tf.tau": 1.0, "tf.emission": 0.5}, progress=False)
+        runs[one_pass] = (np.array([h["loss"] for h in r.history]), [h["level"] for h in r.history],
+                          r.timings["renders"])
+    (new, new_levels, new_renders), (old, old_levels, old_renders) = runs[True], runs[False]
+    assert new_levels == old_levels
+    assert np.abs(new - old).max() < 1e-7 * old[0], np.c_[new, old]
+    big = old > 1e-6 * old[0]
+    assert np.abs(new[big] / old[big] - 1).max() < 1e-4, np.c_[new, old]
+    assert new_renders < old_renders / 3, (new_renders, old_renders)

@@ -250,12 +250,23 @@ class SceneRenderer(ImageMap):
         self.renders += 2 * len(self.sensors)
         return grads
 
+    def one_pass(self, keys=None):
+        """Whether ``linearise`` and ``columns`` march once for ``keys`` (default ``self.keys``):
+        ``Wavefront.probe`` applies (a transfer function's tau and/or emission, ``fitting.tf_jacobian``)."""
+        return bool(self.ONE_PASS and self.wavefront and self.wavefront.probe(keys) is not None)
+
     def linearise(self, values, seed):
-        """(R(x), dense J): one march for both where ``Wavefront.probe`` applies (a transfer
-        function's tau and emission, ``fitting.tf_jacobian``), else ``render`` then ``jacobian``."""
-        if self.ONE_PASS and self.wavefront and self.wavefront.probe() is not None:
+        """(R(x), dense J): one march for both where ``one_pass``, else ``render`` then ``jacobian``."""
+        if self.one_pass():
             return self.wavefront.linearise(values, seed)
         return super().linearise(values, seed)
+
+    def columns(self, values, seed, keys):
+        """(R(x), D [len(keys), K, N, h, w, C]) from one march where ``one_pass(keys)``
+        (``Wavefront.columns``: channel c of D[i, j] is the image's derivative w.r.t. entry (j, c) of key i)."""
+        if not self.one_pass(keys):
+            raise ValueError("columns: no one-pass Jacobian for %s" % ", ".join(keys))
+        return self.wavefront.columns(values, seed, keys)
 
     def jacobian(self, values, seed):
         """Dense J [n, N, h, w, C]: one forward-mode render per unknown (keys in order, C order).

@@ -9,10 +9,10 @@ positions), so at fixed tau the image is linear in the emission:
 
     I = b(tau) + sum_j C_j A_j(tau),    b = I(tau, C = 0),    A_j = I(tau, C = phi_j) - b.
 
-C given tau is then a non-negative linear least-squares problem, solved exactly from m + 1 renders
-(``_emission``). What is left is a problem in tau alone (variable projection, Golub and Pereyra
+C given tau is then a non-negative linear least-squares problem, solved exactly (``_emission``).
+What is left is a problem in tau alone (variable projection, Golub and Pereyra
 1973): r(tau) = min_{C >= 0} |I(tau, C) - T|, minimised by Levenberg-Marquardt on Kaufman's
-Jacobian (the forward-mode derivative in tau at the optimal C, projected off the span of the A_j),
+Jacobian (the derivative in tau at the optimal C, projected off the span of the A_j),
 with tau >= 0 kept by freezing the unknowns a step would push below 0 (no log or softplus: the
 background's tau = 0 is reached exactly, and the scaling does not change as tau shrinks). Each RGB
 channel's pixels depend only on that channel's tau and C, so the three channels are three
@@ -45,6 +45,11 @@ Stages (``TFRun.fit``):
    the edges' aliasing) with at most COARSE_STEPS steps each; the full set of points is then
    fitted once more at the renderer's own spp, then with each channel's own tau (at most
    ``max_steps`` steps each).
+
+Where the renderer has the one-pass Jacobian (``SceneRenderer.one_pass``: the bridge's one
+wavefront, ``fitting.tf_jacobian``), b and every A_j come from one march at C = 0 (A_j = sum_k P_kj
+dI/dC_k, exact as the image is linear in C) and Kaufman's columns from one march at (tau, C); elsewhere
+from m + 1 renders and 1 + m forward-mode renders (J v). Same fit either way (tests/test_fit_tf.py).
 
 Emission that no view sees (a control point whose tau and its neighbours' are ~0) is kept near its
 previous value by a tiny ridge (RIDGE); such a value does not change any image.
@@ -126,8 +131,14 @@ class TFRun:
         return {self.tau_key: np.asarray(tau, np.float32), self.em_key: np.asarray(emission, np.float32)}
 
     def _basis(self, tau, P):
-        """b = I(tau, 0) and A_j = I(tau, phi_j) - b for the level's hat functions (m + 1 renders)."""
-        b = self.renderer.render(self._values(tau, np.zeros_like(tau)), self.seed).astype(np.float64)
+        """b = I(tau, 0) and A_j = I(tau, phi_j) - b for the level's hat functions: one march where the
+        renderer has the one-pass Jacobian (the image is linear in C, so A_j = sum_k P_kj dI/dC_k),
+        else m + 1 renders."""
+        zero = self._values(tau, np.zeros_like(tau))
+        if self.renderer.one_pass([self.em_key]):
+            b, D = self.renderer.columns(zero, self.seed, [self.em_key])
+            return b.astype(np.float64), np.tensordot(P.T, D[0], axes=1)
+        b = self.renderer.render(zero, self.seed).astype(np.float64)
         A = [self.renderer.render(self._values(tau, np.repeat(P[:, j:j + 1], 3, 1)), self.seed) - b
              for j in range(P.shape[1])]
         return b, np.stack(A)
@@ -156,18 +167,22 @@ class TFRun:
     def _jacobian(self, u, w, P, spans):
         """Kaufman's Jacobian per channel [pixels, m]: d r / d u at the optimal emission, projected."""
         tau, em = P @ u, P @ w
-        # the primal at this point first: bridge's Wavefront keeps its radiance, and every JVP at
-        # the same point then marches only its derivative pass (neghip, 8 views at 64²: 0.7 s, not 1.25 s)
-        self.renderer.render(self._values(tau, em), self.seed)
-        cols = []
-        for j in range(P.shape[1]):
-            tangent = {self.em_key: np.zeros_like(em, np.float32)}
-            tangent[self.tau_key] = np.repeat(P[:, j:j + 1], 3, 1).astype(np.float32)
-            cols.append(self.renderer.jvp(self._values(tau, em), self.seed, tangent))
-        d = np.stack(cols).astype(np.float64) / np.sqrt(self.target.size)
+        if self.renderer.one_pass([self.tau_key]):     # every column from one march
+            d = np.tensordot(P.T, self.renderer.columns(self._values(tau, em), self.seed, [self.tau_key])[1][0], axes=1)
+        else:
+            # the primal at this point first: bridge's Wavefront keeps its radiance, and every JVP at
+            # the same point then marches only its derivative pass (neghip, 8 views at 64²: 0.7 s, not 1.25 s)
+            self.renderer.render(self._values(tau, em), self.seed)
+            cols = []
+            for j in range(P.shape[1]):
+                tangent = {self.em_key: np.zeros_like(em, np.float32)}
+                tangent[self.tau_key] = np.repeat(P[:, j:j + 1], 3, 1).astype(np.float32)
+                cols.append(self.renderer.jvp(self._values(tau, em), self.seed, tangent))
+            d = np.stack(cols).astype(np.float64)
+        d = d / np.sqrt(self.target.size)
         out = []
         for c in range(3):
-            J = d[..., c].reshape(len(cols), -1).T
+            J = d[..., c].reshape(len(d), -1).T
             out.append(J - spans[c] @ (spans[c].T @ J))
         return out
 

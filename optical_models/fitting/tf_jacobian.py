@@ -68,9 +68,10 @@ class TFJacobian:
         self.field = self.scale = None
 
     @staticmethod
-    def applies(renderer, marcher):
-        """The dvr medium whose TF holds every key, or None where the one-pass Jacobian does not apply."""
-        keys = renderer.keys
+    def applies(renderer, marcher, keys=None):
+        """The dvr medium whose TF holds every key (default the renderer's), or None where the
+        one-pass Jacobian does not apply."""
+        keys = list(renderer.keys if keys is None else keys)
         prefixes = {k.rsplit(".", 2)[0] for k in keys}
         if not (mi.is_rgb and keys and all(k.endswith((TAU, EMISSION)) for k in keys)
                 and len(set(keys)) == len(keys) and len(prefixes) == 1):

@@ -43,7 +43,7 @@ class Wavefront:
         self._rays = (None, None)       # ((seed, spp), (ray, weight)) of the last rays
         self._primal = (None, None)     # ((stamp, seed, spp), L) of the last primal
         self._marcher = None
-        self._probe = None              # (TFJacobian or None,) once asked
+        self._probes = {}               # keys -> TFJacobian or None, once asked
 
     @staticmethod
     def supports(renderer):
@@ -118,13 +118,15 @@ class Wavefront:
         return m.march(mode, sampler, ray.o, ray.d, ray.maxt, m.sensor_index, True, delta_L=delta_L, state_in=state_in,
                        probe=probe)
 
-    def probe(self):
-        """The one-pass TF Jacobian (``fitting.tf_jacobian``) for these keys, or None where it does not apply."""
+    def probe(self, keys=None):
+        """The one-pass TF Jacobian (``fitting.tf_jacobian``) for ``keys`` (default the renderer's;
+        a subset gives only their columns), or None where it does not apply."""
         from optical_models.fitting.tf_jacobian import TFJacobian
-        if self._probe is None:
-            medium = TFJacobian.applies(self.r, self.marcher())
-            self._probe = (TFJacobian(self.r.keys, medium, self.marcher()),) if medium is not None else (None,)
-        return self._probe[0]
+        keys = tuple(self.r.keys if keys is None else keys)
+        if keys not in self._probes:
+            medium = TFJacobian.applies(self.r, self.marcher(), keys)
+            self._probes[keys] = TFJacobian(keys, medium, self.marcher()) if medium is not None else None
+        return self._probes[keys]
 
     def _develop(self, value):
         """Images [N, h, w, C] from per-sample values: the box filter's mean over each pixel's samples."""
@@ -156,28 +158,38 @@ class Wavefront:
         L = self.primal_state(values, seed)
         return self._develop(mi.Spectrum(L) * self.rays(seed)[1])
 
-    def linearise(self, values, seed):
-        """(images [N, h, w, C], J [n, N, h, w, C]) in one march with the ``probe``: the primal
-        radiance and every column (keys in order, entries in C order), kept as the primal at (values, seed)."""
+    def columns(self, values, seed, keys=None):
+        """(images [N, h, w, C], D [n_keys, K, N, h, w, C] float64) in one march with the ``probe`` of
+        ``keys`` (default the renderer's): channel c of D[i, j] is the column of entry (j, c) of key i
+        (a channel depends only on its own channel's values); the march is kept as the primal at (values, seed)."""
         import drjit as dr
         import mitsuba as mi
-        probe = self.probe()
+        probe = self.probe(keys)
         self.r.set(values)
         ray, weight, sampler = self.rays(seed)
         with dr.suspend_grad():
             L, _, acc = self._sample(dr.ADMode.Primal, sampler, ray, probe=probe)
-            columns = probe.columns(acc, mi.Spectrum(L))
+            columns = [[mi.Spectrum(col) * weight for col in per] for per in probe.columns(acc, mi.Spectrum(L))]
             dr.eval(L, columns)
         self._primal = (self._stamp(values, seed), L)
         self.r.renders += len(self.r.sensors)
         # develop every column at once: [m, C, lanes] -> the mean over each pixel's samples
         n, h, w, c = self.r.image_shape
-        cols = np.stack([np.asarray(mi.Spectrum(col) * weight, np.float32)[:c] for per in columns for col in per])
+        cols = np.stack([np.asarray(col, np.float32)[:c] for per in columns for col in per])
         cols = cols.reshape(len(cols), c, n, h, w, self.spp()).mean(axis=-1, dtype=np.float64)
+        cols = np.moveaxis(cols, 1, -1).reshape((len(columns), -1) + self.r.image_shape)
+        return self._develop(mi.Spectrum(L) * weight), cols
+
+    def linearise(self, values, seed):
+        """(images [N, h, w, C], J [n, N, h, w, C]) in one march (``columns``): the primal radiance and
+        every column (keys in order, entries in C order), kept as the primal at (values, seed)."""
+        images, cols = self.columns(values, seed)
+        c = self.r.image_shape[-1]
+        cols = cols.reshape((-1,) + self.r.image_shape)
         J = np.zeros((len(cols), c) + self.r.image_shape, np.float32)
         for ch in range(c):      # the column of (entry, channel ch) has only channel ch
-            J[:, ch, ..., ch] = cols[:, ch]
-        return self._develop(mi.Spectrum(L) * weight), J.reshape((-1,) + self.r.image_shape)
+            J[:, ch, ..., ch] = cols[..., ch]
+        return images, J.reshape((-1,) + self.r.image_shape)
 
     def jvp(self, values, seed, tangents):
         import drjit as dr
