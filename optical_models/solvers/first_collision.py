@@ -15,7 +15,9 @@ so that a·sigma_t·phi_cell·V, the power each coarse cell scatters first, is t
 Measured (32³ S4/S8 on the 32³-resampled smoke of ``benchmarks.grid_solvers``, sun only): the
 first-collision power of the grid's own walk is 3080, that of a 2x finer grid 2934, a 4x finer one
 2834 (isotropic 64x128x64 cells: 2783); the image's relative L2 error against dvr_multiple_mc
-(16384 spp, noise removed) 0.055 -> 0.026 with the 2x grid (image mean +4.6% -> +1.9%).
+(16384 spp, noise removed) 0.055 -> 0.026 with the 2x grid (image mean +4.6% -> +1.9%), 0.0245 with the 4x
+one.  Cost: the walk of the 2x grid's 262144 cells, 0.29 s against the 32³ grid's own 0.03 s (one light,
+2 shared cores at load ~6), of a 2-5 s S8 solve.
 """
 import numpy as np
 import jax.numpy as jnp
