@@ -182,6 +182,13 @@ def test_first_collision_from_the_fine_grid_is_exact_where_the_coarse_walk_is_no
     cell = lambda field: np.asarray(a * coarse.sigma_t[..., 0] * field.fluence[..., 0]).ravel() * coarse.voxel_volume
     np.testing.assert_allclose(cell(first_collision.lights(coarse, SUN, fine)), exact, rtol=1e-5)
     np.testing.assert_allclose(cell(first_collision.lights(coarse, SUN)), walk, rtol=1e-5)
+    # a point light 1e4 above the grid is that sun to 1e-3 (1/r² across the grid: 8e-4), its component
+    # directions the ones from the light to the coarse cells' centres
+    far = [grid.PointLight((1.0, 1.0, 1e4), 1e8)]
+    field = first_collision.lights(coarse, far, fine)
+    r2 = (1e4 - np.array([1.0, 3.0])) ** 2
+    np.testing.assert_allclose(cell(field), exact * 1e8 / r2, rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(field.components[0][0]), [[0, 0, -1]] * 2, atol=1e-3)
     with warnings.catch_warnings():     # the solvers take it (zonal: the same one line, not compiled here)
         warnings.simplefilter("ignore")
         for s in (harmonics.solve_pn(coarse, SUN, fine=fine), ordinates.solve_ordinates(coarse, SUN, order=2, fine=fine)):
