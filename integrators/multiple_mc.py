@@ -62,8 +62,8 @@ class MultipleMCIntegrator(RBIntegrator):
       homogeneous medium the flight is sampled exactly before the scene is intersected
       (RGB tau: one channel, chosen by the throughput's share, and the MIS pdf over the
       channels, as volpathmis), and the intersection stops at it (volpath's ``ray.maxt``);
-      a ray in vacuum that meets a pure null boundary into a medium enters it in the same
-      loop iteration;
+      a pure null boundary (no emitter) between vacuum and a medium costs no loop iteration of
+      its own: a ray entering goes on inside, one leaving unscattered goes on to the next surface;
     * **next-event estimation** from medium and surface vertices (smooth BSDF lobes) in one
       emitter sample (``nee_samples`` at the first real vertex, where most of the image's
       variance is: with 2, stratified, the per-sample variance of Mitsuba's scenes with null
@@ -170,6 +170,17 @@ class MultipleMCIntegrator(RBIntegrator):
                 t, scattered, absorbed, beta, L = free_flight(M, sampler, o, d, si.t, med, beta, L, δL,
                                                               active, mode, flight)
             active &= ~absorbed & dr.any(beta != 0)
+            if dr.hint(has_media, mode="scalar"):
+                # one that leaves its medium through a pure null boundary (no emitter) into vacuum
+                # goes on to the next surface in the same iteration
+                leave = active & ~scattered & (med != 0) & si.is_valid() & si.is_medium_transition() & \
+                    (si.emitter(scene) == None) & passes_straight(si.bsdf(), active)
+                leave &= M.lanes.index(si.target_medium(d)) == 0
+                o[leave] = si.spawn_ray(d).o
+                med[leave] = 0
+                ray_out = mi.Ray3f(o, d)
+                si = dr.select(leave, scene.ray_intersect(ray_out, leave), si)
+                cur = dr.select(leave, ray_out, cur)
             sc = active & scattered
             depth[sc] += 1
             active &= ~sc | (depth < max_depth)
