@@ -125,7 +125,9 @@ class MultipleMCIntegrator(RBIntegrator):
         M = self.prepare_media(scene)
         has_media = len(M.lanes) > 0
         max_depth, rr_depth, hide = self.max_depth, self.rr_depth, self.hide_emitters
-        nee_samples = self.nee_samples or default_nee_samples(scene)
+        null_bounds = null_boundaries(scene)
+        nee_samples = self.nee_samples or (2 if all(null_bounds) else 1)
+        skip_null = has_media and any(null_bounds)
 
         o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
         med = mi.UInt32(M.lanes.index_of(self._sensor_medium))
@@ -149,7 +151,7 @@ class MultipleMCIntegrator(RBIntegrator):
                 flight = exact_distance(M, sampler, o, d, med, beta, active)
                 cur.maxt = flight[2]
             si = scene.ray_intersect(cur, active)
-            if dr.hint(has_media, mode="scalar"):
+            if dr.hint(skip_null, mode="scalar"):
                 # a ray in vacuum that meets a pure null boundary (no emitter) into a medium
                 # goes on inside without a loop iteration of its own
                 enter = active & (med == 0) & si.is_valid() & si.is_medium_transition() & \
@@ -170,7 +172,7 @@ class MultipleMCIntegrator(RBIntegrator):
                 t, scattered, absorbed, beta, L = free_flight(M, sampler, o, d, si.t, med, beta, L, δL,
                                                               active, mode, flight)
             active &= ~absorbed & dr.any(beta != 0)
-            if dr.hint(has_media, mode="scalar"):
+            if dr.hint(skip_null, mode="scalar"):
                 # one that leaves its medium through a pure null boundary (no emitter) into vacuum
                 # goes on to the next surface in the same iteration
                 leave = active & ~scattered & (med != 0) & si.is_valid() & si.is_medium_transition() & \
@@ -301,13 +303,10 @@ class MultipleMCIntegrator(RBIntegrator):
         return L if is_primal else δL, valid, [], L
 
 
-def default_nee_samples(scene):
-    """``nee_samples`` 0: 2 where every medium boundary is a pure null surface, else 1."""
-    for shape in scene.shapes():
-        bounds = shape.interior_medium() is not None or shape.exterior_medium() is not None
-        if bounds and not dr.all(passes_straight(shape.bsdf(), True)):
-            return 1
-    return 2
+def null_boundaries(scene):
+    """Per shape that bounds a medium: whether it is a pure null surface."""
+    return [bool(dr.all(passes_straight(shape.bsdf(), True))) for shape in scene.shapes()
+            if shape.interior_medium() is not None or shape.exterior_medium() is not None]
 
 
 def register():
