@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from optical_models.app.render import plugin_exists
-from helpers import KEY, RES, check_gradient, grad_scene, random_medium
+from helpers import KEY, RES, check_gradient, grad_scene, grid, random_medium
 
 SOLVERS = ["dvr_pn", "dvr_discrete_ordinates", "dvr_zonal"]
 
@@ -74,10 +74,24 @@ def test_no_gradient_work_without_differentiated_media():
 
 @pytest.mark.slow
 def test_anisotropic_gradient_through_the_first_moment():
-    """HG 0.6: S_N stores L_ms0 and the first moment (12 channels); the albedo gradient still
+    """HG 0.6: S4 stores the moments of L_ms to l = N/2 = 2 (9 per RGB channel) and the
+    forward-peak light (one light x RGB: solvers.delta_m), 30 channels; the albedo gradient still
     matches finite differences (it lost the solve's share before parameter_state compared HG's g
     by value: every render re-solved and the attached copy was dropped)."""
     scene = grad_scene({"type": "dvr_discrete_ordinates", "resolution": 4, "quadrature": "exact"},
                        dict(random_medium(scale=3.0), phase={"type": "hg", "g": 0.6}), env=False)
     check_gradient(scene, KEY % "albedo", n_check=2)
-    assert scene.integrator().radiance.shape[-1] == 12
+    assert scene.integrator().radiance.shape[-1] == 9 * 3 + 3
+
+
+def test_gradient_where_source_iteration_probes_its_contraction():
+    """method 'auto' in a near-conservative medium (albedo 0.97-0.99, optical depth 3-6 per solver cell): the
+    first 16 source iterations do not converge, so the solve measures its contraction again (two
+    sweeps, ``ordinates._source_iteration``) while jax.vjp traces it; that measurement read a traced
+    value and raised ConcretizationTypeError until it probed a detached copy."""
+    rng = np.random.default_rng(1)
+    medium = {"type": "dvr", "sigma_t": grid(rng.uniform(3, 6, (4, 4, 4, 1))),
+              "albedo": grid(rng.uniform(0.97, 0.99, (4, 4, 4, 1))), "emission": grid(rng.uniform(0.1, 1, (4, 4, 4, 3)))}
+    scene = grad_scene({"type": "dvr_discrete_ordinates", "order": 2, "resolution": 2, "quadrature": "exact",
+                        "tol": 1e-5}, medium, env=False)
+    check_gradient(scene, KEY % "albedo", n_check=1, forward=False)

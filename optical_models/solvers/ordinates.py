@@ -178,7 +178,7 @@ def _source_iteration(dims, cst, transport, solver, psi, args, adj, left, rho_sw
         converged = out.result == optx.RESULTS.successful
         if converged or rho_switch is None or left - done < 2:
             return psi, done, converged
-        psi, rho = _probe(dims, cst, psi, 2)
+        psi, rho = _probe(dims, cst, jax.lax.stop_gradient(psi), 2)   # (rho concrete under jax.vjp too)
         done += 2
         if float(rho) >= rho_switch:
             return psi, done, None
