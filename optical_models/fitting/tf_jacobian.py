@@ -32,10 +32,8 @@ samples), and the fit's positivity map x = f(z) is JAX's chain rule on top. It a
 (``TFJacobian.applies``) where the bridge's one wavefront does (the deterministic rungs, null
 shapes, box filters), in RGB, to the ``transfer_function.tau`` / ``.emission`` of the scene's one
 ``dvr`` medium in field form with at most ``transfer.SELECT_CHAIN`` points. The probe reads the medium
-itself (``TFJacobian.properties``: the field texture from the medium's ``field.data``, its box, scale
-and TF, the ops of ``DVRMedium.eval_optical``), so its images are the plain render's bit for bit on
-LLVM; on CUDA it uses the hardware texture path as the medium does by default (``accel=true``: a
-medium built with ``accel=false`` would differ by the hardware's interpolation rounding). Anything else (other
+through its own lookup (``TFJacobian.properties``: ``DVRMedium.field_value``, then the TF and scale as
+``DVRMedium.eval_optical`` applies them), so its images are the plain render's bit for bit. Anything else (other
 keys, several media, scattering or jittered models, workers) keeps the Jacobian of one J v per
 unknown (``SceneRenderer.jacobian``), and matrix-free CG above ``fit.LM_DENSE_MAX`` unknowns.
 """
@@ -60,12 +58,8 @@ class TFJacobian:
         self.keys, self.medium, self.marcher = list(keys), medium, marcher
         self.tau, self.emission = any(k.endswith(TAU) for k in keys), any(k.endswith(EMISSION) for k in keys)
         self.x = [float(v) for v in medium.transfer_function.x.astype("float32")]
-        bb = medium.bbox()
-        to_world = mi.ScalarAffineTransform4f().translate(bb.min).scale(bb.extents())
-        self.to_local = mi.AffineTransform4f(to_world.inverse())
-        self.bbox = mi.BoundingBox3f(mi.Point3f(bb.min), mi.Point3f(bb.max))
         self.emissive = marcher.source is _terms.emission
-        self.field = self.scale = None
+        self.scale = None
 
     @staticmethod
     def applies(renderer, marcher, keys=None):
@@ -91,9 +85,7 @@ class TFJacobian:
         """``DVRMedium.eval_optical`` in field form, (sigma_t, albedo, emission), and the sample the
         probe keeps: (i0, t, inside, sigma_t, emission), f(p) in the TF segment [x_i0, x_i0+1] with
         weight t on its right end (``TransferFunction.eval``'s search, in float32 as there)."""
-        p = mi.Point3f(p)
-        inside = mi.Bool(active) & self.bbox.contains(p)
-        f = self.field.eval(self.to_local @ p, inside)[0]
+        f, inside = self.medium.field_value(p, active)
         tau, albedo, emission = self.medium.transfer_function.eval(f, inside)
         zero = dr.zeros(mi.Spectrum)
         tau, albedo, emission = (dr.select(inside, v, zero) for v in (self.scale * tau, albedo, emission))
@@ -113,11 +105,8 @@ class TFJacobian:
     # -- the probe -------------------------------------------------------------------------------
     def initial(self, n):
         """(A_tau, B_tau, A_C) per control point, and the step start (linear); reads the medium's
-        field and scale as they are now."""
-        params = mi.traverse(self.medium)
-        self.scale = mi.Float(dr.detach(params["scale"]))
-        self.field = mi.Texture3f(mi.TensorXf(dr.detach(params["field.data"])), use_accel=True, migrate=False,
-                                  filter_mode=dr.FilterMode.Linear, wrap_mode=dr.WrapMode.Clamp)
+        scale as it is now."""
+        self.scale = mi.Float(dr.detach(mi.traverse(self.medium)["scale"]))
         k = len(self.x)
         zeros = lambda: tuple(dr.opaque(mi.Spectrum, 0, n) for _ in range(k))
         start = ()

@@ -282,13 +282,14 @@ class DVRMedium(mi.Medium):
     # ------------------------------------------------------------------ project interface
     def eval_optical(self, p, active=True):
         """(sigma_t, albedo, emission) as mi.Spectrum at world points p; zero outside the bbox."""
-        p = mi.Point3f(p)   # a Vector3f would drop the translation of the world->grid transform
-        inside = mi.Bool(active) & (self.m_is_homogeneous | self._bbox_dr.contains(p))
-        v = self._texture.eval(self._to_local @ p, inside) if self._texture is not None else None
         if self._field is not None:
-            sigma_t, albedo, emission = self.transfer_function.eval(v[0], inside)
+            f, inside = self.field_value(p, active)
+            sigma_t, albedo, emission = self.transfer_function.eval(f, inside)
             sigma_t = self._scale * sigma_t
         else:
+            p = mi.Point3f(p)   # a Vector3f would drop the translation of the world->grid transform
+            inside = mi.Bool(active) & (self.m_is_homogeneous | self._bbox_dr.contains(p))
+            v = self._texture.eval(self._to_local @ p, inside) if self._texture is not None else None
             out = []
             for key in QUANTITIES:
                 if key in self._grids:
@@ -303,6 +304,13 @@ class DVRMedium(mi.Medium):
         zero = dr.zeros(mi.Spectrum)
         return (dr.select(inside, sigma_t, zero), dr.select(inside, albedo, zero),
                 dr.select(inside, emission, zero))
+
+    def field_value(self, p, active=True):
+        """(f, inside) in field form: the scalar field at world points p (trilinear), and the lanes
+        inside the bbox (f is 0 outside)."""
+        p = mi.Point3f(p)   # a Vector3f would drop the translation of the world->grid transform
+        inside = mi.Bool(active) & self._bbox_dr.contains(p)
+        return self._texture.eval(self._to_local @ p, inside)[0], inside
 
     def bbox(self):
         """World bounding box (mi.ScalarBoundingBox3f); None for constants (bounded by the shape)."""
