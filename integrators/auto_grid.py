@@ -20,18 +20,28 @@ predicted error of ``dvr_single_scatter``, e_ss):
   (grid_slab.json, 7012b0f, diffuse R error over its multiply scattered share 0.84): S4 -8.0%
   -> r 0.095 (A 0.53), S8 -2.2% -> r 0.026 (A 0.46); A = 0.53.
 
-Cost: solve time = C_SWEEP · cells · N(N+2) directions · iterations · channels (1 for a grey
-medium under grey lights), C_SWEEP = 7e-7 s from the two S8 32³ solves of
-grid_solvers_equal_error.json (cube 28.2 s for 16 iterations: 6.7e-7; smoke 144 s for 78: 7.0e-7;
-JAX compilation included), iterations = ln(1e-4) / ln(a_max) (source iteration's contraction
-bounded by the albedo: 87 at a = 0.9, against 78 measured on the smoke and 16 on the cube);
+Cost: solve time = SOLVE_OVERHEAD + C_SWEEP · cells · N(N+2) directions · iterations, measured
+(``python -m benchmarks.auto --solves``, auto.json's solve_costs: S4/S8 at 16 and 32 voxels on the
+homogeneous cube of tests/test_auto.py, neghip_single and smoke_multiple, the settings dvr_auto hands
+out, load 4-5): a compiled solve costs 5.0-7.7e-8 s per cell·direction·sweep at 32 voxels (S8 32³:
+cube 4.5 s / 25 sweeps, neghip 4.8 s / 24, smoke 3.3 s / 80 at 16x32x16 cells), the smoke's 3
+channels no more than one grey channel (the sweep is vectorised over them); the first solve of a
+configuration in a process adds JAX tracing and compilation, 0.4-6.3 s with the persistent JAX cache
+of these runs (SOLVE_OVERHEAD 3 s; a cold cache and the ~10 s JAX import are not in it).  Was
+(359cc98-era sweeps) C_SWEEP 7e-7 per channel: 12-40x the measured cost of S8 at 32³.
+iterations = ln(SOLVE_TOL) / ln(rho), rho = a_max · tau_c / (1 + tau_c): source iteration's
+contraction, the albedo times the chance a scattered photon collides again inside the medium
+(Wigner's rational escape probability 1/(1 + tau_c), tau_c the extinction-weighted mean extinction
+times the box's mean chord 4V/S; no constant fitted): predicted / measured sweeps: cube 22 / 25,
+neghip 21-22 / 15-24, smoke 76-79 / 71-80 (was ln(1e-4)/ln(a_max): 87, 41, 87);
 gather = GATHER_FACTOR times ``dvr_single_scatter``'s time at the spp its noise needs
-(grid_gather.json: 1.04-1.13 x at equal spp, stochastic gather).
+(grid_gather.json at 27e02f2: warm wall 1.02-1.06 x for S4 / S8 at equal spp, stochastic gather).
 
 **Where it fails.** Four measured scenes ground it (one homogeneous cube, one smoke, one slab):
 other structure (thin sheets, hard shadows cast inside the medium) can make r larger than
-predicted; the iteration count is an upper bound for media that leak light (5x too high on
-the cube), so the cost is pessimistic there; the timings are of this 2-core machine at load
+predicted; the escape estimate treats the medium as one convex body (a medium of separate clumps
+leaks more, and converges in fewer sweeps, than its box's chord says); GMRES (method auto,
+above rho 0.9) is costed as source iteration; the timings are of this 2-core machine at load
 3-8, and a different CPU (or a GPU for JAX) moves every cost constant.
 """
 import math
@@ -42,16 +52,17 @@ import numpy as np
 R0, R1 = 0.0134, 0.0728
 K_STRUCTURE = 0.264
 A_ANISO = 0.53
-C_SWEEP = 7e-7
-GATHER_FACTOR = 1.13
+C_SWEEP = 6.5e-8
+SOLVE_OVERHEAD = 3.0
+GATHER_FACTOR = 1.06
 SOLVE_TOL = 1e-4
 RESOLUTIONS = (16, 32)
 CANDIDATES = tuple(("dvr_discrete_ordinates", {"order": n, "resolution": r}) for n in (4, 8) for r in RESOLUTIONS)
 
 
 def medium_structure(scene, medium, resolution):
-    """(tau_cell, s, cells, grey, a_max) of the medium on ``resolution`` voxels along its longest
-    axis (or an (nx, ny, nz) tuple)."""
+    """(tau_cell, s, cells, grey, a_max, tau_chord) of the medium on ``resolution`` voxels along its
+    longest axis (or an (nx, ny, nz) tuple)."""
     from .grid_scene import fine_samples
     fine = tuple(2 * int(n) for n in resolution) if isinstance(resolution, tuple) else 2 * resolution
     with dr.suspend_grad():
@@ -66,7 +77,10 @@ def medium_structure(scene, medium, resolution):
     s = float(np.sqrt(np.sum(residual ** 2) / max(np.sum(sigma ** 2), 1e-30)))
     tau = means * 4 * max(spacing)
     tau_cell = float(np.sum(tau ** 2) / max(np.sum(tau), 1e-30))
-    return tau_cell, s, nx * ny * nz, grey, float(albedo.max())
+    sides = np.array(sigma.shape[::-1], np.float64) * np.asarray(spacing, np.float64)
+    chord = 4 * np.prod(sides) / (2 * (sides[0] * sides[1] + sides[1] * sides[2] + sides[0] * sides[2]))
+    tau_chord = float(np.sum(means ** 2) / max(np.sum(means), 1e-30) * chord)
+    return tau_cell, s, nx * ny * nz, grey, float(albedo.max()), tau_chord
 
 
 def phase_g(medium):
@@ -85,7 +99,17 @@ def predict(e_ss, structure, g, order):
     return e_ss * (R0 + R1 * min(tau_cell, 1.0) + K_STRUCTURE * s + A_ANISO * g ** (order + 2))
 
 
+def chord_depth(structure):
+    return structure[5]
+
+
+def iterations(structure):
+    """Source iterations to SOLVE_TOL: ln(tol) / ln(rho), rho = a_max·tau_c/(1 + tau_c) (module docstring)."""
+    a_max, tau_chord = structure[4], structure[5]
+    rho = a_max * tau_chord / (1 + tau_chord)
+    return math.log(SOLVE_TOL) / math.log(min(max(rho, 1e-3), 0.999))
+
+
 def solve_seconds(structure, order):
-    _, _, cells, grey, a_max = structure
-    iterations = math.log(SOLVE_TOL) / math.log(min(max(a_max, 1e-3), 0.999))
-    return C_SWEEP * cells * order * (order + 2) * iterations * (1 if grey else 3)
+    """Predicted seconds of an S_order solve (module docstring: three channels cost as one)."""
+    return SOLVE_OVERHEAD + C_SWEEP * structure[2] * order * (order + 2) * iterations(structure)

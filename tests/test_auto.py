@@ -63,8 +63,9 @@ PROBE = dict(probe_size=16, probe_spp=16)      # small probes: the decisions bel
 
 def test_large_film_picks_a_grid_solver():
     """A homogeneous cube (optical depth 4, albedo 0.9) on a 2048² film at tolerance 0.03: predicted
-    S_N error 0.013-0.018 (single scattering 0.56), and with these probes Monte Carlo 8e4-1e5 s
-    against 5e3-9e3 s for a solve + gather (probe seeds 0 and 5): a >= 9x margin."""
+    S_N error 0.013-0.018 (single scattering 0.56), and with these probes Monte Carlo 1.5e4-2.7e4 s
+    against 540-850 s for a solve + gather (probe seeds 0 and 5, auto_grid's costs of 7c34280, load
+    ~4; 8e4-1e5 against 5e3-9e3 s with the costs before): a >= 20x margin."""
     c = choose(cube_scene(2.0, 0.9, size=2048, sky=0, emission=0), tolerance=0.03, **PROBE)
     assert c.model == "dvr_discrete_ordinates" and c.params["resolution"] in (16, 32), c
     assert c.costs[min(c.costs, key=c.costs.get)] < c.costs["dvr_multiple_mc"] and "predicted cost" in str(c), c
@@ -72,7 +73,7 @@ def test_large_film_picks_a_grid_solver():
 
 def test_small_film_keeps_monte_carlo():
     """The same cube on 16² at tolerance 0.1: the grid solvers are within it (0.018) but a solve
-    (>= 6 s predicted) costs far more than Monte Carlo's few hundredths of a second."""
+    (>= 3.1 s predicted) costs far more than Monte Carlo's 0.06-0.1 s (probe seeds 0 and 5)."""
     c = choose(cube_scene(2.0, 0.9, size=16, sky=0, emission=0), tolerance=0.1, **PROBE)
     assert c.model == "dvr_multiple_mc" and any("ordinates" in k for k in c.costs), c
 
