@@ -21,19 +21,22 @@ predicted error of ``dvr_single_scatter``, e_ss):
   -> r 0.095 (A 0.53), S8 -2.2% -> r 0.026 (A 0.46); A = 0.53.
 
 Cost: solve time = SOLVE_OVERHEAD + C_SWEEP · cells · N(N+2) directions · iterations, measured
-(``python -m benchmarks.auto --solves``, auto.json's solve_costs: S4/S8 at 16 and 32 voxels on the
-homogeneous cube of tests/test_auto.py, neghip_single and smoke_multiple, the settings dvr_auto hands
-out, load 4-5): a compiled solve costs 5.0-7.7e-8 s per cell·direction·sweep at 32 voxels (S8 32³:
-cube 4.5 s / 25 sweeps, neghip 4.8 s / 24, smoke 3.3 s / 80 at 16x32x16 cells), the smoke's 3
-channels no more than one grey channel (the sweep is vectorised over them); the first solve of a
-configuration in a process adds JAX tracing and compilation, 0.4-6.3 s with the persistent JAX cache
-of these runs (SOLVE_OVERHEAD 3 s; a cold cache and the ~10 s JAX import are not in it).  Was
-(359cc98-era sweeps) C_SWEEP 7e-7 per channel: 12-40x the measured cost of S8 at 32³.
+(``python -m benchmarks.auto --solves``, auto.json's solve_costs, clean clone of b445e61, load 3.6-5.1:
+S4/S8 at 16 and 32 voxels on the homogeneous cube of tests/test_auto.py, neghip_single and
+smoke_multiple, the settings dvr_auto hands out): a compiled solve costs 4.6-9.2e-8 s per
+cell·direction·sweep at 32 voxels (S8 32³: cube 3.0 s / 25 sweeps, neghip 4.2 s / 24, smoke 3.1 s /
+80 at 16x32x16 cells; a scratch run before it 5.0-7.7e-8), the smoke's 3 channels no more than one
+grey channel (the sweep is vectorised over them); the first solve of a configuration in a process
+adds JAX tracing and compilation: 0.2-1.5 s over the compiled solve with the persistent JAX cache
+warm, 0.8-6.9 s in the scratch run (SOLVE_OVERHEAD 3 s; a cold cache and the ~10 s JAX import are
+not in it).  Predicted / measured first solve: S8 32³ cube 6.7 / 3.5 s, neghip 6.7 / 4.7, smoke
+6.4 / 4.2; at 16 voxels 3.1-3.5 / 0.3-1.6 s (the overhead term).  Was (359cc98-era sweeps) C_SWEEP
+7e-7 per channel and no overhead: S8 32³ on the cube 160 s predicted.
 iterations = ln(SOLVE_TOL) / ln(rho), rho = a_max · tau_c / (1 + tau_c): source iteration's
 contraction, the albedo times the chance a scattered photon collides again inside the medium
 (Wigner's rational escape probability 1/(1 + tau_c), tau_c the extinction-weighted mean extinction
-times the box's mean chord 4V/S; no constant fitted): predicted / measured sweeps: cube 22 / 25,
-neghip 21-22 / 15-24, smoke 76-79 / 71-80 (was ln(1e-4)/ln(a_max): 87, 41, 87);
+times the box's mean chord 4V/S; no constant fitted): predicted / measured sweeps: cube 21.7 / 25,
+neghip 20.6-21.6 / 15-24, smoke 76-79 / 71-80 (was ln(1e-4)/ln(a_max): 87, 41, 87);
 gather = GATHER_FACTOR times ``dvr_single_scatter``'s time at the spp its noise needs
 (grid_gather.json at 27e02f2: warm wall 1.02-1.06 x for S4 / S8 at equal spp, stochastic gather).
 
@@ -41,7 +44,9 @@ gather = GATHER_FACTOR times ``dvr_single_scatter``'s time at the spp its noise 
 other structure (thin sheets, hard shadows cast inside the medium) can make r larger than
 predicted; the escape estimate treats the medium as one convex body (a medium of separate clumps
 leaks more, and converges in fewer sweeps, than its box's chord says); GMRES (method auto,
-above rho 0.9) is costed as source iteration; the timings are of this 2-core machine at load
+above rho 0.9) is costed as source iteration; fixed costs besides the sweeps are not modelled
+(ct_emission, albedo 0, which dvr_auto's exact screen takes before any solve: 5 sweeps at 32
+voxels cost 4.8-5.0 s compiled, the sky's transmittance walks and the resampling); the timings are of this 2-core machine at load
 3-8, and a different CPU (or a GPU for JAX) moves every cost constant.
 """
 import math
