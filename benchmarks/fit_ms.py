@@ -104,13 +104,6 @@ class HeldSolve:
         self.integrator, self._solve, self.held, self.solves = integrator, integrator.solve_scene, False, 0
         self._attached = integrator.attached_radiance
         integrator.solve_scene = self._solve_scene
-        integrator.marcher = self._marcher
-
-    def _marcher(self, scene):
-        import drjit as dr
-        import mitsuba as mi
-        dr.detail.new_scope(dr.backend_v(mi.Float))   # (a render callback thread reading the main thread's arrays)
-        return type(self.integrator).marcher(self.integrator, scene)
 
     def release(self):
         """The exact model: re-solve at every new parameter value, gradients through the solve."""
@@ -143,7 +136,6 @@ def grid_fit(P, start, budget, exact=()):
     """L-BFGS on the grid solver's model from ``start``, in rounds of ROUND_STEPS between re-solves
     (at the resolutions in ``exact``: the exact model, re-solved at every step with the gradient
     through the solve); also returns each round's resolution, steps, loss and time."""
-    import drjit as dr
     from optical_models.fitting import fit as F
     om, mi, vol = P.om, P.mi, P.vol
     grid = np.minimum(start, TAU_CAP)
@@ -160,7 +152,6 @@ def grid_fit(P, start, budget, exact=()):
         held.resolve(scene)    # (also in exact rounds: a first solve in the main thread, not the fit's callback)
         if n in exact:
             held.release()
-            dr.detail.new_scope(dr.backend_v(mi.Float))   # the fit's render callback thread reads this thread's arrays
         left = budget - (time.perf_counter() - t0)
         r = F.fit(scene, list(P.targets), P.sensors, params={"sigma_t": grid}, model=integrator,
                   optimiser="lbfgs", max_steps=ROUND_STEPS, spp=GRID_SPP, time_budget_s=max(left, 1),

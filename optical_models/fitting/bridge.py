@@ -34,9 +34,35 @@ Seeds: a stochastic render uses a fresh seed on each primal evaluation when
 ``fresh_seeds`` is set (decorrelated Monte Carlo steps); the seed travels as a
 residual so that the derivative of an evaluation replays exactly its paths.
 """
+import functools
 import threading
 
 import numpy as np
+
+
+def take_over():
+    """A new Dr.Jit scope for the calling thread, before it uses arrays another thread made.
+
+    Dr.Jit gives each new variable its thread's scope id, and a kernel refuses a variable whose
+    inputs have a higher one (``jitc_assemble(): variable r.. (scope ..) depends on r.. (scope ..)``).
+    XLA runs the render callbacks on its own threads, so the scope of whichever thread has been idle
+    falls behind: a callback builds on what the main thread last left in the scene, and the main
+    thread, after a fit, on what the callbacks left (the grid solvers' lights and radiance: the first
+    exact grid-solver fit of ``benchmarks.fit_ms`` failed in the render after its optimisation).
+    ``new_scope`` takes the next value of one counter shared by all threads, above every existing
+    variable's; every ``SceneRenderer`` operation (callbacks and the main thread's own) starts so."""
+    import drjit as dr
+    import mitsuba as mi
+    dr.detail.new_scope(dr.backend_v(mi.Float))
+
+
+def _handoff(method):
+    """``method`` of a SceneRenderer, run in a new Dr.Jit scope (``take_over``)."""
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        take_over()
+        return method(self, *args, **kwargs)
+    return run
 
 
 class ImageMap:
@@ -170,10 +196,12 @@ class SceneRenderer(ImageMap):
         return int(img.shape[2]) if len(mi.TensorXf(img).shape) == 3 else 1
 
     # -- parameter values <-> numpy ---------------------------------------------------------
+    @_handoff
     def values(self):
         """Current parameter values as a dict of numpy float32 arrays."""
         return {k: to_numpy(self.params[k]) for k in self.keys}
 
+    @_handoff
     def set(self, values):
         """Write ``values`` (dict key -> array) into the scene; grids may change resolution."""
         import drjit as dr
@@ -187,6 +215,7 @@ class SceneRenderer(ImageMap):
         self._current = stamp
 
     # -- the map and its derivatives (numpy in, numpy out) -----------------------------------
+    @_handoff
     def render(self, values, seed):
         """R(x): images [N, h, w, C] float32."""
         import drjit as dr
@@ -209,6 +238,7 @@ class SceneRenderer(ImageMap):
             out[i] = np.asarray(img).reshape(out.shape[1:])
         return out
 
+    @_handoff
     def jvp(self, values, seed, tangents):
         """J v: derivative images [N, h, w, C] along ``tangents`` (dict key -> array)."""
         if self.wavefront:
@@ -227,6 +257,7 @@ class SceneRenderer(ImageMap):
         self.renders += 2 * len(self.sensors)
         return out
 
+    @_handoff
     def vjp(self, values, seed, cotangent):
         """J^T w: parameter gradients (dict key -> array) for image cotangents [N, h, w, C]."""
         import drjit as dr
@@ -255,12 +286,14 @@ class SceneRenderer(ImageMap):
         ``Wavefront.probe`` applies (a transfer function's tau and/or emission, ``fitting.tf_jacobian``)."""
         return bool(self.ONE_PASS and self.wavefront and self.wavefront.probe(keys) is not None)
 
+    @_handoff
     def linearise(self, values, seed):
         """(R(x), dense J): one march for both where ``one_pass``, else ``render`` then ``jacobian``."""
         if self.one_pass():
             return self.wavefront.linearise(values, seed)
         return super().linearise(values, seed)
 
+    @_handoff
     def columns(self, values, seed, keys):
         """(R(x), D [len(keys), K, N, h, w, C]) from one march where ``one_pass(keys)``
         (``Wavefront.columns``: channel c of D[i, j] is the image's derivative w.r.t. entry (j, c) of key i)."""
