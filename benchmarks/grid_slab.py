@@ -66,7 +66,9 @@ FLUX_SPP, FLUX_BATCHES = 8192, 8  # meter direction sampling, fixed seeds. Measu
 # se 0.07%, T -0.49%, se 0.17%)
 # (label, plugin, params, per case: "all" of its nz, "first" only, or absent). S2/S6 at one nz keep
 # the run shorter (the harness re-solves for every measurement); S8 runs at every nz (the MCML
-# target is S8 at nz <= 32); S12 and S16 on the thick case only (its R(mu=1) is limited by the order).
+# target is S8 at nz <= 32); S12 and S16 on the thick case only (its R(mu=1) is limited by the order);
+# S8p, S12p: directions "product", the double-Gauss x azimuth set (solvers/quadrature.product), whose polar
+# rule is the one polar_errors measures.
 ALL = {"thin": "all", "thick": "all", "mcml": "all"}
 SERIES = [("zonal", "dvr_zonal", {}, ALL),
           ("S2", "dvr_discrete_ordinates", {"order": 2}, {"thin": "first", "thick": "first"}),
@@ -75,6 +77,8 @@ SERIES = [("zonal", "dvr_zonal", {}, ALL),
           ("S8", "dvr_discrete_ordinates", {"order": 8}, ALL),
           ("S12", "dvr_discrete_ordinates", {"order": 12}, {"thick": "all"}),
           ("S16", "dvr_discrete_ordinates", {"order": 16}, {"thick": "all"}),
+          ("S8p", "dvr_discrete_ordinates", {"order": 8, "directions": "product"}, {"thick": "all", "mcml": "all"}),
+          ("S12p", "dvr_discrete_ordinates", {"order": 12, "directions": "product"}, {"thick": "all"}),
           ("P1", "dvr_pn", {"order": 1}, ALL),
           ("P3", "dvr_pn", {"order": 3}, ALL)]
 # (case, series label, [(width, lateral)]) at the case's second nz, last measurement only
@@ -157,6 +161,7 @@ def run_config(case, model, params, nz, width, lateral=None, meas=None):
             "values": values, "max_abs_rel_err": max(abs(x["rel_err"]) for x in values), "cold_s": cold,
             "warm_s": [r[1] for r in warm_runs], "solve_s": [float(s.solve_time) for s in sols[1:] or sols],
             "iterations": [int(np.max(np.asarray(s.iterations))) for s in sols],
+            "directions": len(sols[0].weights) if sols and sols[0].weights is not None else None,
             "converged": [bool(s.converged) for s in sols],
             "warnings": sorted({w for r in runs for w in r[3]})}
 

@@ -388,7 +388,13 @@ class DiscreteOrdinates(GridSolverIntegrator):
     __doc__ = grid_doc("Discrete ordinates S_N (``dvr_discrete_ordinates``)", """\
      * - order
        - |int|
-       - N of the level-symmetric quadrature: 2, 4, 6, 8, 12 or 16 (Default: 4)
+       - N of the quadrature: 2, 4, 6, 8, 12 or 16 (Default: 4)
+     * - directions
+       - |string|
+       - The S_N set: ``lqn`` (level-symmetric, N(N+2) directions) or ``product`` (double-Gauss polar cosines
+         about z, N/2 per hemisphere, times 4(N//4 + 1) azimuths: S8 96 directions; exact on each
+         z-hemisphere: DISORT 1 thick R(mu=1) S8 +0.87% at nz 32, LQn -2.15%; MCML diffuse R -0.12%,
+         LQn -1.64%; only about z, the grid's z axis, so for a slab whose normal is z) (Default: ``lqn``)
      * - method
        - |string|
        - ``auto``, ``source_iteration`` or ``gmres`` (Default: ``auto``)
@@ -399,7 +405,7 @@ class DiscreteOrdinates(GridSolverIntegrator):
          radiance: near-empty cells, where it converges slowest, no longer set the sweep count)
          (Default: ``elementwise``)
 """, 1e-4, 200, """\
-The transport equation (eq15) swept along the N(N+2) directions of the S_N set, in-scattering
+The transport equation (eq15) swept along the directions of the S_N set (LQn: N(N+2)), in-scattering
 by the delta-M truncated phase function (order N/2); the collided radiance's spherical-harmonic
 moments up to l = N/2 reach the gather. Ray effects at low order in thin media (a warning says so).
 """)
@@ -410,9 +416,11 @@ moments up to l = N/2 reach the gather. Ray effects at low order in thin media (
     def __init__(self, props):
         super().__init__(props)
         self.settings["stop"] = read_choice(props, self.name, "stop", "elementwise", ("elementwise", "max"))
+        self.settings["quadrature"] = read_choice(props, self.name, "directions", "lqn", ("lqn", "product"))
 
     def angular(self):
-        # LQn integrates Y_lm·Y_l'm' up to l = N/2 exactly for N <= 8, to 4e-3 at N = 12, 16 (solvers/quadrature.py)
+        # LQn integrates Y_lm·Y_l'm' up to l = N/2 exactly for N <= 8, to 4e-3 at N = 12, 16; the product
+        # set up to l + l' = N - 1 (solvers/quadrature.py)
         return self.order // 2, self.order // 2
 
     def solve(self, gm, lights, phase, fine):

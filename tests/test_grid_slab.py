@@ -114,6 +114,19 @@ def test_disort1_thick_s12_within_two_percent(single_scatter_errors):
     assert abs(err) < 0.02, err
 
 
+def test_disort1_thick_s8_product_within_two_percent(single_scatter_errors):
+    """The same target with S8 on the product set (directions 'product': double-Gauss polar cosines,
+    exact on each hemisphere; 96 directions): at nz 32 on the 1D slab measured +0.87% (nz 64 +0.20%;
+    mu 0.1 / 0.5 at nz 32: -3.9 / -1.4%), where LQn's S8 gives -2.15% (nz 64 -2.61%). Tolerance 2%."""
+    need("dvr_discrete_ordinates")
+    integ = dict(type="dvr_discrete_ordinates", order=8, directions="product", resolution="1 1 32",
+                 step_size=THICK_STEP, max_steps=10 ** 7)
+    m, _ = slab.slab_radiance(integ, *THICK, None, 0.1, 1.0, spp=1, size=4, width=1000.0, medium=dvr(*THICK))
+    err = m / slab.DISORT1[THICK][1.0] - 1
+    assert abs(single_scatter_errors["thick"]) > 0.02
+    assert abs(err) < 0.02, err
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mu", [0.1, 0.5, 1.0])
 def test_disort1_thick_s8_fine(single_scatter_errors, mu):

@@ -1,7 +1,7 @@
 """Level-symmetric LQn sets (optical_models.solvers.quadrature) against their defining conditions
 and the published table (Lewis & Miller, "Computational Methods of Neutron Transport", table 4-1)."""
 import itertools
-from math import prod
+from math import gamma, prod
 
 import numpy as np
 import pytest
@@ -121,3 +121,55 @@ def test_s16_satisfies_the_moment_conditions():
 def test_bad_order():
     with pytest.raises(InputError, match="'order': 10 is not 2, 4, 6, 8, 12 or 16"):
         quadrature.level_symmetric(10)
+
+
+# ---------------------------------------------------------------- product set (double-Gauss x azimuths)
+
+def hemisphere_moment(a, b, c):
+    """∫ x^a y^b z^c dΩ over the upper hemisphere z > 0 (exact): the azimuthal integral of
+    cos^a sin^b times ∫_0^1 (1 - mu²)^((a+b)/2) mu^c dmu = B((c+1)/2, (a+b)/2 + 1) / 2."""
+    if a % 2 or b % 2:
+        return 0.0
+    dfac = lambda k: prod(range(k, 0, -2))
+    k = (a + b) // 2
+    azimuthal = 2 * np.pi * dfac(a - 1) * dfac(b - 1) / dfac(a + b)
+    return azimuthal * 0.5 * gamma((c + 1) / 2) * gamma(k + 1) / gamma((c + 1) / 2 + k + 1)
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_product_directions_and_weights(order):
+    dirs, w = quadrature.directions(order, "product")
+    m = quadrature.azimuths(order)
+    assert m > order and m % 4 == 0
+    assert len(w) == order * m and np.all(w > 0) and abs(w.sum() - 4 * np.pi) < 1e-12
+    assert np.allclose(np.linalg.norm(dirs, axis=1), 1.0, atol=1e-12)
+    assert np.min(np.abs(dirs)) > 1e-3                                   # none on an axis or a plane
+    # the polar cosines are double-Gauss: the N/2 Gauss-Legendre nodes of [0, 1] on each hemisphere
+    x, _ = np.polynomial.legendre.leggauss(order // 2)
+    assert np.allclose(np.unique(np.abs(dirs[:, 2]).round(12)), np.sort(0.5 * (x + 1)).round(12))
+    key = {tuple(d.round(9)): wk for d, wk in zip(dirs, w)}
+    for t in ((-1, 1, 1), (1, -1, 1), (1, 1, -1)):                         # reflections and x <-> y
+        assert all(abs(key[tuple((d * t).round(9))] - wk) < 1e-13 for d, wk in zip(dirs, w))
+    assert all(abs(key[tuple(d[[1, 0, 2]].round(9))] - wk) < 1e-13 for d, wk in zip(dirs, w))
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_product_integrates_polynomials_exactly_on_each_hemisphere(order):
+    """Every monomial of degree <= N - 1 over the sphere and over the hemisphere z > 0 (the half-range
+    moments LQn's levels miss); degree N is not exact (z^N over a hemisphere)."""
+    dirs, w = quadrature.directions(order, "product")
+    x, y, z = dirs.T
+    up = z > 0
+    for deg in range(order):
+        for a in range(deg + 1):
+            for b in range(deg - a + 1):
+                c = deg - a - b
+                f = x ** a * y ** b * z ** c
+                assert abs(w @ f - sphere_moment(a, b, c)) < 1e-11, (a, b, c)
+                assert abs(w[up] @ f[up] - hemisphere_moment(a, b, c)) < 1e-11, (a, b, c)
+    assert abs(w[up] @ z[up] ** order / hemisphere_moment(0, 0, order) - 1) > 1e-9     # S16: 6e-9
+
+
+def test_quadrature_kind_refused():
+    with pytest.raises(InputError, match="field 'quadrature': 'gauss' is not 'lqn' or 'product'"):
+        quadrature.directions(8, "gauss")

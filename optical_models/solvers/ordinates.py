@@ -19,8 +19,11 @@ visible at low order (N <= 4) in optically thin media (max optical depth across 
 where the collided source stays concentrated near the light: ``solve_ordinates`` warns
 (RuntimeWarning) in that regime (``warn_ray_effects``).
 
-* Quadrature: level-symmetric LQn, N = 2, 4, 6, 8, 12, 16 (N(N+2) directions; ``quadrature.py``:
-  Lewis & Miller, "Computational Methods of Neutron Transport", table 4-1, derived there).
+* Quadrature (``quadrature``): level-symmetric LQn, N = 2, 4, 6, 8, 12, 16 (N(N+2) directions;
+  ``quadrature.py``: Lewis & Miller, "Computational Methods of Neutron Transport", table 4-1, derived
+  there), or 'product': double-Gauss polar cosines about z (N/2 per hemisphere) x 4(N//4 + 1) azimuths
+  (S8: 96 directions), exact on each z-hemisphere to degree N - 1, where LQn's levels are not (the
+  thick slab's R(mu=1), ``benchmarks.grid_slab``).
 * Phase matrix P_kl = d_k p(ω_k·ω_l) d_l, symmetrically scaled (Sinkhorn) so that
   Σ_l w_l P_kl = 1 = Σ_k w_k P_kl: scattering conserves energy and keeps an isotropic field
   isotropic (isotropic, ('hg', g), 'blinn').
@@ -85,7 +88,7 @@ import optimistix as optx
 
 from optical_models.errors import InputError
 from . import first_collision, grid, krylov, sweep
-from .quadrature import level_symmetric
+from .quadrature import directions as quadrature_set, level_symmetric  # noqa: F401 (tests use ordinates.level_symmetric)
 
 METHODS = ("auto", "source_iteration", "gmres")
 STOPS = ("elementwise", "max")
@@ -211,12 +214,12 @@ def _hashable(phase):
     return tuple(_hashable(v) for v in phase) if isinstance(phase, (list, tuple)) else phase
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _sources(order, phase, shape, scat, emission, components, fluence, q1_sky):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _sources(order, kind, phase, shape, scat, emission, components, fluence, q1_sky):
     """q0 = a·tau·q1 + C·tau [K, N, C] (q1: the first-collision source of the lights, their
     ``grid.direct_fluence`` components and fluence, and of the sky, q1_sky), qf = a·tau·q1 of the lights
     alone and their slopes (``grid.first_collision_slopes``)."""
-    dirs, wts = level_symmetric(order)
+    dirs, wts = quadrature_set(order, kind)
     q1 = jnp.zeros((len(wts),) + scat.shape, jnp.float32)
     for d, phi in components:
         lobe = _normalised_lobe(phase, dirs, wts, jnp.reshape(d, (-1, 3)))       # [K, 1 or N]
@@ -248,10 +251,11 @@ def _max_optical_depth(medium):
 
 def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4, max_iter=200,
                     method="auto", rho_switch=0.9, restart=30, warn_ray_effects=True, sky_directions=64,
-                    stop="elementwise", fine=None):
+                    stop="elementwise", fine=None, quadrature="lqn"):
     """Discrete-ordinates solve of a GridMedium (see the module docstring); returns a grid.Solution.
 
-    order: N of the level-symmetric set (2, 4, 6, 8, 12, 16); phase: 'isotropic', ('hg', g) or 'blinn';
+    order: N of the quadrature set (2, 4, 6, 8, 12, 16); quadrature: 'lqn' (level-symmetric) or
+    'product' (double-Gauss polar x azimuths, ``quadrature.product``); phase: 'isotropic', ('hg', g) or 'blinn';
     method: 'auto', 'source_iteration' or 'gmres' (module docstring; rho_switch, restart);
     tol: relative change (source iteration) or relative residual (gmres) of the collided radiance;
     stop: source iteration's test of that change, 'elementwise' (|Δpsi| <= tol·|psi| + 1e-3·tol·max psi
@@ -269,7 +273,7 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     if stop not in STOPS:
         raise InputError("solve_ordinates: field 'stop': %r is not 'elementwise' or 'max'" % (stop,))
     t0 = time.perf_counter()
-    dirs, wts = level_symmetric(order)
+    dirs, wts = quadrature_set(order, quadrature)
     grid.phase_eval(phase, jnp.zeros(1))                             # validates the phase
     if warn_ray_effects and order <= 4 and grid.concrete(medium.sigma_t):
         tmax = _max_optical_depth(medium)
@@ -295,7 +299,7 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
         phi_sky = jnp.einsum("j,jnc->nc", jnp.asarray(sw, jnp.float32), tj)
         q1_sky = jnp.einsum("kj,jnc->knc", lobe * jnp.asarray(sw, jnp.float32)[None], tj)
         sky_rad = _transmittances(medium, dirs) * L
-    q0, qf, slope = _sources(order, _hashable(phase), shape, scat, emission.reshape(n, nc), direct.components,
+    q0, qf, slope = _sources(order, quadrature, _hashable(phase), shape, scat, emission.reshape(n, nc), direct.components,
                              direct.fluence, q1_sky)
     P = jnp.asarray(phase_matrix(phase, dirs, wts) * wts[None, :], jnp.float32)    # [K, K] incl. w_l
 
@@ -350,7 +354,7 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     if rho is not None:
         info["spectral_radius"] = rho
     sol = grid.Solution(medium, emission, (scat * direct.fluence.reshape(n, nc) / (4 * np.pi)).reshape(shape + (nc,)),
-                        scatter.reshape(shape + (nc,)), "ordinates/S%d/%s" % (order, method), steps, residual,
+                        scatter.reshape(shape + (nc,)), "ordinates/S%d%s/%s" % (order, "-product" * (quadrature == "product"), method), steps, residual,
                         ok, info=info, radiance=radiance,
                         directions=dirs, weights=wts, phase=phase, direct_components=direct.components,
                         sky=(scat * phi_sky / (4 * np.pi)).reshape(shape + (nc,)),

@@ -1,4 +1,5 @@
-"""Level-symmetric LQn quadrature on the sphere (the directions of discrete ordinates, ``ordinates.py``).
+"""Quadratures on the sphere for discrete ordinates (``ordinates.py``): level-symmetric LQn and a
+product set of double-Gauss polar cosines (``product``).
 
 An S_N set has N/2 levels: the same cosines mu_1 < ... < mu_{N/2} on each axis, with
 
@@ -23,6 +24,18 @@ mu_x^12, ..., mu_x^N are exact; a mixed moment of degree 12 errs by up to 1e-4 o
 
 Values: Lewis & Miller, "Computational Methods of Neutron Transport" (1984), table 4-1 (Carlson's
 LQn sets), here to 12 digits from the conditions above (tests/test_quadrature.py derives them).
+
+Product set (``product``, ``directions(order, "product")``): polar cosines mu = ±z from double-Gauss,
+the N/2 Gauss-Legendre nodes of [0, 1] on each hemisphere (weights summing to 1 on it), times
+M = 4·(N//4 + 1) azimuths phi_j = (j + 1/2)·2π/M (equal weights; M > N, a multiple of 4, none on an
+axis), N·M directions (S8: 96, against LQn's 80; S4 32 / 24, S12 192 / 168, S16 320 / 288).  It
+integrates exactly every polynomial of degree <= N - 1 over the sphere *and over each z-hemisphere*
+(each half-range Gauss rule is exact to degree N - 1 in mu, the azimuthal rule to frequency M - 1),
+which LQn's levels are not (their z-levels as a half-range rule: the thick slab's R(mu=1) -2.5% at
+N = 8 in ``benchmarks.grid_slab.polar_errors``, double-Gauss -0.12%).  Not exact: degree N (the
+products of the l = N/2 harmonics the gather takes), and the set is symmetric only under the
+reflections of x, y, z and the swap of x and y (z is the polar axis: the one to align with a slab's
+normal).
 """
 import itertools
 
@@ -46,6 +59,7 @@ _LQN = {
                           ((1, 3, 3), 0.0344958296174), ((2, 2, 3), 0.00851806542233)]),
 }
 ORDERS = tuple(sorted(_LQN))
+KINDS = ("lqn", "product")
 
 
 def levels(order):
@@ -74,3 +88,34 @@ def level_symmetric(order):
                     dirs.append(v / np.linalg.norm(v) * (sx, sy, sz))
                     wts.append(w / wsum * np.pi / 2)
     return np.asarray(dirs), np.asarray(wts)
+
+
+def azimuths(order):
+    """M = 4·(N//4 + 1) azimuths of the product set of order N (module docstring)."""
+    return 4 * (order // 4 + 1)
+
+
+def product(order):
+    """Product set of order N: double-Gauss polar cosines x uniform azimuths (module docstring);
+    directions [N·M, 3] (unit) and weights summing to 4π."""
+    if order not in _LQN:
+        raise InputError("solve_ordinates: field 'order': %r is not %s"
+                         % (order, ", ".join(map(str, ORDERS[:-1])) + " or %d" % ORDERS[-1]))
+    x, gw = np.polynomial.legendre.leggauss(order // 2)
+    mu, wmu = 0.5 * (x + 1), 0.5 * gw                          # Gauss-Legendre on [0, 1], weights sum 1
+    m = azimuths(order)
+    phi = (np.arange(m) + 0.5) * 2 * np.pi / m
+    dirs, wts = [], []
+    for sz in (1, -1):
+        for mi, wi in zip(mu, wmu):
+            s = np.sqrt(1 - mi ** 2)
+            dirs.append(np.stack([s * np.cos(phi), s * np.sin(phi), np.full(m, sz * mi)], 1))
+            wts.append(np.full(m, 2 * np.pi * wi / m))
+    return np.concatenate(dirs), np.concatenate(wts)
+
+
+def directions(order, kind="lqn"):
+    """The S_N set of ``kind`` ('lqn': ``level_symmetric``, 'product': ``product``): directions, weights."""
+    if kind not in KINDS:
+        raise InputError("solve_ordinates: field 'quadrature': %r is not 'lqn' or 'product'" % (kind,))
+    return level_symmetric(order) if kind == "lqn" else product(order)
