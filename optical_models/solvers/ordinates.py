@@ -22,8 +22,9 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
 * Quadrature (``quadrature``): level-symmetric LQn, N = 2, 4, 6, 8, 12, 16 (N(N+2) directions;
   ``quadrature.py``: Lewis & Miller, "Computational Methods of Neutron Transport", table 4-1, derived
   there), or 'product': double-Gauss polar cosines about z (N/2 per hemisphere) x 4(N//4 + 1) azimuths
-  (S8: 96 directions), exact on each z-hemisphere to degree N - 1, where LQn's levels are not (the
-  thick slab's R(mu=1), ``benchmarks.grid_slab``).
+  (S8: 96 directions), exact on each z-hemisphere to degree N - 1, where LQn's levels are not:
+  DISORT 1 thick R(mu=1) S8 nz 32 / 64 +0.87 / +0.20% (LQn -2.15 / -2.61%), MCML diffuse R nz 32
+  -0.12% (LQn -1.64%) (``benchmarks.grid_slab`` run_config at 4e76d5f); 3D S8 32³: 5-8% more time.
 * Phase matrix P_kl = d_k p(ω_k·ω_l) d_l, symmetrically scaled (Sinkhorn) so that
   Σ_l w_l P_kl = 1 = Σ_k w_k P_kl: scattering conserves energy and keeps an isotropic field
   isotropic (isotropic, ('hg', g), 'blinn').
