@@ -242,7 +242,8 @@ def test_every_solver_parameter_in_the_table_is_read():
     from integrators import grid_solvers, params
     values = dict(step_size=0.1, quadrature="linear", jitter=True, rr_threshold=0.01, max_steps=10, surfaces="black",
                   max_depth=2, rr_depth=3, shadows=False, shadow_mode="cache", cache_resolution=8, resolution="4 4 2",
-                  max_cells=64, export="", tol=1e-3, max_iter=20, emitter_samples=4, gather="trilinear", stop="max")
+                  max_cells=64, export="", tol=1e-3, max_iter=20, emitter_samples=4, gather="trilinear", stop="max",
+                  directions="product")
     orders = {"dvr_zonal": None, "dvr_discrete_ordinates": 2, "dvr_pn": 3}
     methods = {"dvr_zonal": "gmres", "dvr_discrete_ordinates": "source_iteration", "dvr_pn": None}
     for cls in (grid_solvers.Zonal, grid_solvers.DiscreteOrdinates, grid_solvers.SphericalHarmonics):
