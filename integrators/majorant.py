@@ -150,12 +150,14 @@ def medium_grid(scene, medium, cells, boundary_bbox):
 
 class MajorantTables:
     """Per-medium grid parameters gathered by medium index inside the kernel; ``homogeneous``
-    flags the closed-form media; ``tracked`` / ``closed_form``: some medium is not / is homogeneous."""
+    flags the closed-form media; ``tracked`` / ``closed_form``: some medium is not / is homogeneous;
+    ``chromatic``: some homogeneous medium's channels differ."""
 
     def __init__(self, entries):
         bmin, bext, res, off, unb, data, low = [[0.0] * 3], [[1.0] * 3], [[1] * 3], [0], [True], [0.0], [0.0]
-        homogeneous = [False]
-        for bbox, r, grid, lgrid, hom in entries:
+        homogeneous, chromatic = [False], False
+        for bbox, r, grid, lgrid, hom, chrom in entries:
+            chromatic |= chrom
             homogeneous.append(hom)
             unbounded = bbox is None
             bmin.append([0.0] * 3 if unbounded else list(bbox.min))
@@ -175,6 +177,7 @@ class MajorantTables:
         self.low = mi.Float(t(low, np.float32))
         self.homogeneous = mi.Bool(t(homogeneous))
         self.tracked, self.closed_form = not all(homogeneous[1:]), any(homogeneous[1:])
+        self.chromatic = chromatic
 
 
 def dda_start(tab, idx, o, d, t0, active):

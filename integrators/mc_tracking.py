@@ -52,7 +52,8 @@ class Media:
             bbox, res, grid, low = medium_grid(scene, m, cells, box)
             if bbox is None and bounded:   # homogeneous inside boundary shapes: clip to them
                 bbox = mi.ScalarBoundingBox3f(box.min - 1e-4 * box.extents(), box.max + 1e-4 * box.extents())
-            entries.append((bbox, res, grid * (1 + margin), low, m.is_homogeneous()))
+            entries.append((bbox, res, grid * (1 + margin), low, m.is_homogeneous(),
+                            m.is_homogeneous() and float(low.min()) < float(grid.max())))
         self.tables = MajorantTables(entries)
 
     def phase(self, med):
@@ -71,7 +72,7 @@ def medium_interaction(p, d, t):
 
 def _channel_mean(q, x):
     """sum_c q_c·x_c: the pdf of spectral MIS over the channels chosen with probabilities q."""
-    return dr.sum(q * x) if dr.size_v(mi.Spectrum) > 1 else x[0]
+    return dr.sum(q * x)
 
 
 def channel_probabilities(beta):
@@ -97,7 +98,7 @@ def exact_distance(M, sampler, o, d, med, beta, active):
         with dr.suspend_grad():
             sigma_t, _, _ = M.lanes.properties(med, o + d * t0, exact)
         mu = sigma_t[0]
-        if dr.size_v(mi.Spectrum) > 1:
+        if tab.chromatic:
             q = channel_probabilities(beta)
             u, cdf = sampler.next_1d(exact), mi.Float(0.0)
             for c in range(1, dr.size_v(mi.Spectrum)):
@@ -117,13 +118,12 @@ def _exact_flight(M, o, d, t0, t_col, t1, med, beta, L, δL, active, mode):
     T(l)/P(s > l) (1 for a grey tau). So the mean of beta never grows (q is beta's share).
     In the derivative modes these ratios are re-evaluated attached."""
     is_primal = mode == dr.ADMode.Primal
-    q = channel_probabilities(beta)
     with dr.resume_grad(when=not is_primal):
         sigma_t, albedo, emission = M.lanes.properties(med, o + d * t0, active)
         col = active & (t_col < t1)
         s = dr.select(col, t_col, t1) - t0
         ratio = dr.select(col, sigma_t, 1.0) * dr.exp(-sigma_t * s)
-        pdf = dr.detach(_channel_mean(q, ratio))
+        pdf = dr.detach(_channel_mean(channel_probabilities(beta), ratio) if M.tables.chromatic else ratio[0])
         ratio = ratio / dr.select(pdf > 0, pdf, 1.0)
         contrib = dr.select(col, beta * emission * ratio, 0.0)
         w = dr.select(col, albedo, 1.0) * ratio
