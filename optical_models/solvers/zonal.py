@@ -236,13 +236,13 @@ def balance_factors(apply, tau, escape, tol=BALANCE_TOL, max_iter=BALANCE_MAX_IT
     active = (tau > 0) & (1 - escape > MIN_INTERCEPT)
     b = jnp.where(active, tau * (1 - escape), 1.0)
 
-    def step(d, _):
-        gd = apply(tau * d)
+    def step(d, ap):
+        gd = ap(tau * d)
         ok = active & (gd > 0)
         return jnp.where(ok, jnp.sqrt(jnp.where(ok, d * b / jnp.where(ok, gd, 1.0), 1.0)), 1.0)
     solver = optx.FixedPointIteration(rtol=tol, atol=tol)
     adj = optx.ImplicitAdjoint(linear_solver=krylov.Krylov(tol, 40, max_iter))
-    out = optx.fixed_point(step, solver, jnp.ones_like(tau), max_steps=max_iter, throw=False, adjoint=adj)
+    out = optx.fixed_point(step, solver, jnp.ones_like(tau), apply, max_steps=max_iter, throw=False, adjoint=adj)
     return out.value, out.stats["num_steps"], out.result == optx.RESULTS.successful
 
 
@@ -299,12 +299,20 @@ def _spectral_radius(apply, a, n, iters=12):
     return lam
 
 
+def _matvec(F, g):
+    return F @ g
+
+
+def _balanced(d, apply, g):
+    return d * apply(d * g)
+
+
 def _operator(sigma, esc, spacing, far_field, block):
     """(apply, balancing iterations, max |d - 1|) for one channel: apply(g) = F·g, or D F D g
     when ``esc`` (escape probabilities) is given."""
     if far_field == "dense":
         F = dense_form_factors(sigma, spacing)
-        apply = lambda g: F @ g
+        apply = jax.tree_util.Partial(_matvec, F)
     else:
         apply = clustered_operator(sigma, spacing, block)
     if esc is None:
@@ -313,7 +321,7 @@ def _operator(sigma, esc, spacing, far_field, block):
     if grid.concrete(d) and not bool(ok):
         warnings.warn("solve_zonal: form-factor balancing did not converge in %d iterations"
                       % BALANCE_MAX_ITER, RuntimeWarning, stacklevel=3)
-    return (lambda g: d * apply(d * g)), it, jnp.max(jnp.abs(d - 1))
+    return jax.tree_util.Partial(_balanced, d, apply), it, jnp.max(jnp.abs(d - 1))
 
 
 def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", far_field="auto",
@@ -400,7 +408,7 @@ def _solve_linear(apply, a, e, method, tol, max_iter):
     krylov_solver = krylov.Krylov(tol, 40, max_iter)
     if method == "fixed_point":
         solver = optx.FixedPointIteration(rtol=tol, atol=tol * 1e-3 * (jnp.max(jnp.abs(e)) + 1e-30))
-        out = optx.fixed_point(lambda g, _: e + a * apply(g), solver, e, max_steps=max_iter, throw=False,
+        out = optx.fixed_point(lambda g, ap: e + a * ap(g), solver, e, apply, max_steps=max_iter, throw=False,
                                adjoint=optx.ImplicitAdjoint(linear_solver=krylov_solver))
         return out.value, out.stats["num_steps"], out.result == optx.RESULTS.successful
     op = lx.FunctionLinearOperator(lambda g: g - a * apply(g), jax.ShapeDtypeStruct(e.shape, e.dtype))
