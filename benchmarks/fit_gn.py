@@ -90,20 +90,26 @@ class Counted:
             setattr(self.cls, name, fn)
 
 
-def render_seconds(mi, dr, scene, keys, sensors, wavefront, repeats=7):
-    """Median seconds of one primal render of all the views (fresh values each time: no cache)."""
-    from optical_models.fitting.bridge import SceneRenderer
-    r = SceneRenderer(scene, keys, sensors, spp=SPP, wavefront=wavefront)
+def _median_seconds(dr, r, op, repeats):
+    """Median seconds of ``op(values, 0)`` on renderer r (after one untimed call), fresh values each
+    time (no cache)."""
     x = r.values()
-    r.render(x, 0)
+    op(x, 0)
     ts = []
     for i in range(repeats):
         xi = {k: v * np.float32(1 + 0.01 * (i + 1)) for k, v in x.items()}
         t = time.perf_counter()
-        r.render(xi, 0)
+        op(xi, 0)
         dr.sync_thread()
         ts.append(time.perf_counter() - t)
     return float(np.median(ts))
+
+
+def render_seconds(mi, dr, scene, keys, sensors, wavefront, repeats=7):
+    """Median seconds of one primal render of all the views."""
+    from optical_models.fitting.bridge import SceneRenderer
+    r = SceneRenderer(scene, keys, sensors, spp=SPP, wavefront=wavefront)
+    return _median_seconds(dr, r, r.render, repeats)
 
 
 def linearise_seconds(mi, dr, scene, keys, sensors, repeats=7):
@@ -113,16 +119,7 @@ def linearise_seconds(mi, dr, scene, keys, sensors, repeats=7):
     r = SceneRenderer(scene, keys, sensors, spp=SPP)
     if r.wavefront is None or r.wavefront.probe() is None:
         return None
-    x = r.values()
-    r.linearise(x, 0)
-    ts = []
-    for i in range(repeats):
-        xi = {k: v * np.float32(1 + 0.01 * (i + 1)) for k, v in x.items()}
-        t = time.perf_counter()
-        r.linearise(xi, 0)
-        dr.sync_thread()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+    return _median_seconds(dr, r, r.linearise, repeats)
 
 
 SETTINGS = {   # name: (one wavefront, one-pass Jacobian, linear solve up to 64 unknowns, above)
