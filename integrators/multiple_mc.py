@@ -67,8 +67,8 @@ class MultipleMCIntegrator(RBIntegrator):
     * **next-event estimation** from medium and surface vertices (smooth BSDF lobes) in one
       emitter sample (``nee_samples`` at the first real vertex, where most of the image's
       variance is: with 2, stratified, the per-sample variance of Mitsuba's scenes with null
-      medium boundaries drops by 17-48% for 15-25% more time; behind thin, smooth or rough
-      dielectric boundaries it dropped by 2-6% and did not pay); its shadow ray crosses null surfaces and media with residual ratio
+      medium boundaries drops by 19-49% for 18-28% more time; behind thin, smooth or rough
+      dielectric boundaries it dropped by 0-10% and did not pay); its shadow ray crosses null surfaces and media with residual ratio
       tracking (exact in homogeneous media); combined with phase or BSDF sampling by MIS
       (power heuristic), emitter hits weighted accordingly (full weight after a delta lobe);
     * **Russian roulette** on max(beta)·eta² after ``rr_depth`` vertices.
