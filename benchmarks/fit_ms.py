@@ -39,7 +39,7 @@ TUTORIAL_LR = 0.02 # the tutorial's Adam learning rate (grid values in [0, 1], m
 MC_LR = 0.1        # MC + Adam as before: learning rate on log(sigma_t), 4 spp
 EVAL_S = 10        # of an MC fit's TOTAL_S: its setup, the step past the deadline, the 16-spp training-view render
 EXTINCTION = {"learning_rate": [0.1, 0.05, 0.01], "spp": 16, "c2f": [8, 16]}   # a rate per level: 8^3, 16^3, 32^3
-ALBEDO = {"learning_rate": 0.1, "end": 0.01, "decay": 0.99, "spp": 4, "seconds": 300, "c2f": [8, 16]}
+ALBEDO = {"learning_rate": 0.1, "end": 0.01, "decay": 0.99, "spp": 4, "seconds": TOTAL_S - EVAL_S, "c2f": [8, 16]}
 
 
 class MCProblem:
