@@ -67,7 +67,7 @@ def solve_costs(scenes):
             sol = integrator.solution
             row = {"scene": name, "model": model, "params": params, "cells": structure[2],
                    "channels": 1 if structure[3] else 3, "a_max": structure[4],
-                   "tau_chord": auto_grid.chord_depth(structure),
+                   "tau_chord": structure[5],
                    "solve_s": seconds[0], "again_s": seconds[1], "solver_s": sol.solve_time,
                    "iterations": int(sol.iterations), "method": sol.method,
                    "predicted_s": auto_grid.solve_seconds(structure, params["order"]),

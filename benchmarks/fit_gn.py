@@ -117,7 +117,7 @@ def linearise_seconds(mi, dr, scene, keys, sensors, repeats=7):
     views, or None where it does not apply."""
     from optical_models.fitting.bridge import SceneRenderer
     r = SceneRenderer(scene, keys, sensors, spp=SPP)
-    if r.wavefront is None or r.wavefront.probe() is None:
+    if not r.one_pass():
         return None
     return _median_seconds(dr, r, r.linearise, repeats)
 

@@ -169,7 +169,7 @@ def choose(scene, tolerance=0.01, probe_size=32, probe_spp=64, seed=0, rung_para
                               "predicted error %.2g <= tolerance %.2g" % (err, tolerance), estimates)
         e_mc = float(np.sqrt(np.sum((m0 - m1) ** 2) / 2 / norm2))          # one probe render's noise
         costs = {FULL[0]: t_mc / (probe_pixels * probe_spp) * pixels * probe_spp * (e_mc / tolerance) ** 2}
-        medium, grey_lights, note = grid_medium(scene)
+        medium, _, note = grid_medium(scene)
         grid = {}
         if medium is not None:
             structures = {r: auto_grid.medium_structure(scene, medium, r) for r in auto_grid.RESOLUTIONS}
@@ -187,7 +187,6 @@ def choose(scene, tolerance=0.01, probe_size=32, probe_spp=64, seed=0, rung_para
             for key, (model, params, structure) in grid.items():
                 budget2 = tolerance ** 2 - estimates[key] ** 2
                 spp = max(1.0, 4 * e_g ** 2 / budget2)
-                structure = structure[:3] + (structure[3] and grey_lights,) + structure[4:]
                 costs[key] = auto_grid.solve_seconds(structure, params["order"]) + per_sample * spp
     best = min(costs, key=costs.get)
     if best == FULL[0]:

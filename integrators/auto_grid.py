@@ -104,10 +104,6 @@ def predict(e_ss, structure, g, order):
     return e_ss * (R0 + R1 * min(tau_cell, 1.0) + K_STRUCTURE * s + A_ANISO * g ** (order + 2))
 
 
-def chord_depth(structure):
-    return structure[5]
-
-
 def iterations(structure):
     """Source iterations to SOLVE_TOL: ln(tol) / ln(rho), rho = a_max·tau_c/(1 + tau_c) (module docstring)."""
     a_max, tau_chord = structure[4], structure[5]

@@ -52,8 +52,9 @@ class Media:
             bbox, res, grid, low = medium_grid(scene, m, cells, box)
             if bbox is None and bounded:   # homogeneous inside boundary shapes: clip to them
                 bbox = mi.ScalarBoundingBox3f(box.min - 1e-4 * box.extents(), box.max + 1e-4 * box.extents())
-            entries.append((bbox, res, grid * (1 + margin), low, m.is_homogeneous(),
-                            m.is_homogeneous() and float(low.min()) < float(grid.max())))
+            homogeneous = m.is_homogeneous()
+            entries.append((bbox, res, grid * (1 + margin), low, homogeneous,
+                            homogeneous and float(low.min()) < float(grid.max())))
         self.tables = MajorantTables(entries)
 
     def phase(self, med):

@@ -13,7 +13,7 @@ from mitsuba.ad.integrators.common import RBIntegrator, mis_weight
 from .media import parameter_state, scene_media
 from .mc_tracking import Media, exact_distance, free_flight, medium_interaction, transmittance
 from .params import read_number, register_integrator
-from .surfaces import passes_straight
+from .surfaces import null_boundaries, passes_straight
 
 NAME = "dvr_multiple_mc"
 UNBOUNDED = 0xffffffff
@@ -107,9 +107,9 @@ class MultipleMCIntegrator(RBIntegrator):
         key = parameter_state(scene_media(scene))
         hit = self._cache.get(id(scene))
         if hit is None or hit[0] != key:
-            hit = (key, Media(scene, self.majorant_resolution, self.majorant_margin))
+            hit = (key, Media(scene, self.majorant_resolution, self.majorant_margin), null_boundaries(scene))
             self._cache[id(scene)] = hit
-        return hit[1]
+        return hit[1:]
 
     def sample_rays(self, scene, sensor, sampler):
         self._sensor_medium = sensor.get_medium()
@@ -122,10 +122,9 @@ class MultipleMCIntegrator(RBIntegrator):
             raise RuntimeError("dvr_multiple_mc: forward-mode differentiation is not supported; "
                                "use render_backward")
         is_primal = mode == dr.ADMode.Primal
-        M = self.prepare_media(scene)
+        M, null_bounds = self.prepare_media(scene)
         has_media = len(M.lanes) > 0
         max_depth, rr_depth, hide = self.max_depth, self.rr_depth, self.hide_emitters
-        null_bounds = null_boundaries(scene)
         nee_samples = self.nee_samples or (2 if all(null_bounds) else 1)
         skip_null = has_media and any(null_bounds)
 
@@ -301,12 +300,6 @@ class MultipleMCIntegrator(RBIntegrator):
             active &= sc | surf
 
         return L if is_primal else δL, valid, [], L
-
-
-def null_boundaries(scene):
-    """Per shape that bounds a medium: whether it is a pure null surface."""
-    return [bool(dr.all(passes_straight(shape.bsdf(), True))) for shape in scene.shapes()
-            if shape.interior_medium() is not None or shape.exterior_medium() is not None]
 
 
 def register():

@@ -69,7 +69,13 @@ def passes_straight(bsdf, hit):
 
 def only_pure_null(scene):
     """Whether every shape of the scene is a pure null boundary (e.g. a medium's bbox shape)."""
-    return all(dr.all(pure_null(*_flags(shape.bsdf(), mi.Bool(True)))) for shape in scene.shapes())
+    return all(dr.all(passes_straight(shape.bsdf(), True)) for shape in scene.shapes())
+
+
+def null_boundaries(scene):
+    """Per shape that bounds a medium: whether it is a pure null surface."""
+    return [bool(dr.all(passes_straight(shape.bsdf(), True))) for shape in scene.shapes()
+            if shape.interior_medium() is not None or shape.exterior_medium() is not None]
 
 
 def unlit_draws(sampler):

@@ -98,45 +98,8 @@ def normal_cholesky():
     LAPACK's QR of the tall [m + n, n] matrix: on 2 cores that QR's OpenBLAS threads spun against
     Dr.Jit's and the other processes, 0.2-2.5 s per 36-unknown step for a 0.05 s Jacobian
     (``benchmarks/fit_gn.py``). Full rank is assumed (a damped system is)."""
-    return _normal_cholesky_class()()
-
-
-@functools.lru_cache(maxsize=None)
-def _normal_cholesky_class():
-    import equinox.internal as eqxi
-    import jax.numpy as jnp
-    import jax.scipy as jsp
     import lineax as lx
-    from lineax._solver.misc import (pack_structures, ravel_vector, transpose_packed_structures,
-                                     unravel_solution)
-
-    class NormalCholesky(lx.AbstractLinearSolver):
-        def init(self, operator, options):
-            a = operator.as_matrix()
-            factor = jsp.linalg.cho_factor(a.T @ a)[0]
-            return (a, factor), eqxi.Static(False), pack_structures(operator)
-
-        def compute(self, state, vector, options):
-            (a, factor), transposed, structures = state
-            v = ravel_vector(vector, structures)
-            if transposed.value:      # (A^+)^T v = A (A^T A)^-1 v
-                x = a @ jsp.linalg.cho_solve((factor, False), v)
-            else:                     # A^+ v = (A^T A)^-1 A^T v
-                x = jsp.linalg.cho_solve((factor, False), a.T @ v)
-            return unravel_solution(x, structures), lx.RESULTS.successful, {}
-
-        def transpose(self, state, options):
-            matrices, transposed, structures = state
-            return (matrices, eqxi.Static(not transposed.value), transpose_packed_structures(structures)), {}
-
-        def conj(self, state, options):
-            (a, factor), transposed, structures = state
-            return ((a.conj(), factor.conj()), transposed, structures), {}
-
-        def assume_full_rank(self):
-            return True
-
-    return NormalCholesky
+    return lx.Normal(lx.Cholesky())
 
 
 def normal_cg(max_steps, rtol=1e-8):
@@ -296,9 +259,9 @@ class Run:
         with jax.enable_x64(True):
             return self._level(li, n_levels, values, solver, optimiser, max_steps, stochastic)
 
-    def _column_norms(self, z, render, probes=HUTCHINSON_PROBES):
+    def _column_norms(self, z, render):
         """sqrt(diag(J^T J)) of the residuals at z: exact from the dense Jacobian (``dense``), else
-        E[(J^T w)^2] over ``probes`` Rademacher w."""
+        E[(J^T w)^2] over HUTCHINSON_PROBES Rademacher w."""
         import jax
         import jax.numpy as jnp
         residuals = lambda y: self.residuals(y, render)[0]
@@ -309,11 +272,11 @@ class Run:
             r, pullback = jax.vjp(residuals, z)
             rng = np.random.default_rng(12345)
             acc = {k: 0.0 for k in self.keys}
-            for _ in range(probes):
+            for _ in range(HUTCHINSON_PROBES):
                 w = jnp.asarray(rng.choice([-1.0, 1.0], r.shape), r.dtype)
                 (g,) = pullback(w)
                 acc = {k: acc[k] + np.asarray(g[k], np.float64) ** 2 for k in self.keys}
-            d = {k: np.sqrt(acc[k] / probes) for k in self.keys}
+            d = {k: np.sqrt(acc[k] / HUTCHINSON_PROBES) for k in self.keys}
         peak = max(float(v.max()) for v in d.values())
         return {k: np.maximum(v, 1e-3 * peak if peak > 0 else 1.0) for k, v in d.items()}
 

@@ -76,7 +76,8 @@ class TFJacobian:
         tf = getattr(medium, "transfer_function", None)
         if tf is None or len(tf.x) > SELECT_CHAIN or "field.data" not in mi.traverse(medium):
             return None
-        holder = [s for s in renderer.scene.shapes() if s.id() + ".interior_medium" == prefixes.pop()]
+        prefix = prefixes.pop()
+        holder = [s for s in renderer.scene.shapes() if s.id() + ".interior_medium" == prefix]
         inside = holder[0].interior_medium() if len(holder) == 1 else None
         return medium if inside is not None and inside.ptr == medium.ptr else None
 

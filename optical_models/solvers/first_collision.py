@@ -28,38 +28,33 @@ from . import grid
 
 def lights(medium, local_lights, fine=None):
     """The solvers' uncollided light of ``local_lights`` on ``medium``: ``grid.direct_fluence`` on its own
-    grid, or with ``fine`` (the same medium on f x f x f times the cells) ``direct_fluence(fine, ., f)``."""
+    grid, or with ``fine`` (the same medium on f x f x f times the cells) ``direct_fluence(fine, ., f, medium)``."""
     if fine is None:
         return grid.direct_fluence(medium, local_lights)
     ratio = np.asarray(fine.shape, float) / np.asarray(medium.shape, float)
     if not (np.all(ratio == ratio[0]) and ratio[0] >= 1 and ratio[0] == int(ratio[0])):
         raise InputError("first collision: field 'fine': shape %s is not an integer multiple of the grid %s on "
                          "every axis" % (fine.shape, medium.shape))
-    return direct_fluence(fine, local_lights, int(ratio[0]))
+    return direct_fluence(fine, local_lights, int(ratio[0]), medium)
 
 
-def _block(v, f):
-    nz, ny, nx = (n // f for n in v.shape[:3])
-    return v[:nz * f, :ny * f, :nx * f].reshape(nz, f, ny, f, nx, f, -1).mean(axis=(1, 3, 5))
-
-
-def direct_fluence(fine, local_lights, factor):
-    """``grid.DirectField`` of ``local_lights`` (point and directional) on ``fine.block_average(factor)``:
+def direct_fluence(fine, local_lights, factor, coarse):
+    """``grid.DirectField`` of ``local_lights`` (point and directional) on ``coarse``, the grid ``fine``
+    block-averaged by ``factor`` (only its geometry is read):
     per light the scattering-weighted cell average of ``fine``'s uncollided fluence (module docstring).
     A point light's component direction is the one from the light to the coarse cell's centre."""
     f = int(factor)
     field = grid.direct_fluence(fine, local_lights)
     if f == 1:
         return field
-    coarse = fine.block_average(f)
     n, nc = int(np.prod(coarse.shape)), fine.channels
     scat = fine.albedo * fine.sigma_t
-    weight = _block(scat, f)
+    weight = grid.block_mean(scat, f)
     has = weight > 0
     comps, total = [], jnp.zeros(coarse.shape + (nc,), jnp.float32)
     for light, (d, phi) in zip(local_lights, field.components):
         phi = phi.reshape(fine.shape + (nc,))
-        cell = jnp.where(has, _block(scat * phi, f) / jnp.where(has, weight, 1.0), _block(phi, f))
+        cell = jnp.where(has, grid.block_mean(scat * phi, f) / jnp.where(has, weight, 1.0), grid.block_mean(phi, f))
         if isinstance(light, grid.DirectionalLight):
             direction = d
         else:

@@ -70,11 +70,15 @@ def levels(order):
     return np.sqrt(mu1 ** 2 + np.arange(order // 2) * 2 * (1 - 3 * mu1 ** 2) / (order - 2))
 
 
-def level_symmetric(order):
-    """LQn directions [N(N+2), 3] (unit) and weights summing to 4π."""
+def _check_order(order):
     if order not in _LQN:
         raise InputError("solve_ordinates: field 'order': %r is not %s"
                          % (order, ", ".join(map(str, ORDERS[:-1])) + " or %d" % ORDERS[-1]))
+
+
+def level_symmetric(order):
+    """LQn directions [N(N+2), 3] (unit) and weights summing to 4π."""
+    _check_order(order)
     mu = levels(order)
     octant = []
     for idx, w in _LQN[order][1]:
@@ -98,9 +102,7 @@ def azimuths(order):
 def product(order):
     """Product set of order N: double-Gauss polar cosines x uniform azimuths (module docstring);
     directions [N·M, 3] (unit) and weights summing to 4π."""
-    if order not in _LQN:
-        raise InputError("solve_ordinates: field 'order': %r is not %s"
-                         % (order, ", ".join(map(str, ORDERS[:-1])) + " or %d" % ORDERS[-1]))
+    _check_order(order)
     x, gw = np.polynomial.legendre.leggauss(order // 2)
     mu, wmu = 0.5 * (x + 1), 0.5 * gw                          # Gauss-Legendre on [0, 1], weights sum 1
     m = azimuths(order)

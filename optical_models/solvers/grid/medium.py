@@ -25,6 +25,12 @@ def _channels(name, value, shape):
     return arr
 
 
+def block_mean(v, f):
+    """Mean of a [z, y, x, ...] array over f x f x f blocks (a remainder beyond whole blocks is dropped)."""
+    nz, ny, nx = (n // f for n in v.shape[:3])
+    return v[:nz * f, :ny * f, :nx * f].reshape(nz, f, ny, f, nx, f, -1).mean(axis=(1, 3, 5))
+
+
 @jax.tree_util.register_pytree_node_class
 @dataclasses.dataclass
 class GridMedium:
@@ -98,12 +104,9 @@ class GridMedium:
         if min(nz, ny, nx) < 1:
             raise InputError("GridMedium.block_average: factor %d exceeds grid shape %s" % (f, self.shape))
 
-        def avg(v):
-            v = v[:nz * f, :ny * f, :nx * f]
-            return v.reshape(nz, f, ny, f, nx, f, -1).mean(axis=(1, 3, 5))
-        sig = avg(self.sigma_t)
-        scat = avg(self.sigma_t * self.albedo)
-        emi = avg(self.sigma_t * self.emission)
+        sig = block_mean(self.sigma_t, f)
+        scat = block_mean(self.sigma_t * self.albedo, f)
+        emi = block_mean(self.sigma_t * self.emission, f)
         safe = jnp.where(sig > 0, sig, 1.0)
         return GridMedium(sig, jnp.where(sig > 0, scat / safe, 0.0), jnp.where(sig > 0, emi / safe, 0.0),
                           tuple(s * f for s in self.spacing), self.origin)
