@@ -11,13 +11,13 @@ import mitsuba as mi
 from mitsuba.ad.integrators.common import RBIntegrator, mis_weight
 
 from .media import parameter_state, scene_media
-from .mc_tracking import Media, exact_distance, free_flight, medium_interaction, transmittance
+from .mc_nee import emitter_samples
+from .mc_tracking import Media, exact_distance, free_flight, medium_interaction
 from .params import read_number, register_integrator
 from .surfaces import null_boundaries, passes_straight
 
 NAME = "dvr_multiple_mc"
 UNBOUNDED = 0xffffffff
-GOLDEN = 0.6180339887498949
 
 
 class MultipleMCIntegrator(RBIntegrator):
@@ -213,44 +213,8 @@ class MultipleMCIntegrator(RBIntegrator):
             nee_surf = surf & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth) & (depth + 1 < max_depth)
             first = ~valid
             n_nee = dr.select(first, float(nee_samples), 1.0)
-            ref = dr.zeros(mi.Interaction3f)
-            ref.p = dr.select(nee_surf, si.p, p_sc)
-            ref.n = dr.select(nee_surf, si.n, mi.Normal3f(0.0))
-            ref.time, ref.wavelengths = si.time, si.wavelengths
-            u_nee = sampler.next_2d(sc | nee_surf)
-            for k in range(nee_samples):
-                nee = (sc | nee_surf) & (first | (k == 0))
-                shift = mi.Point2f(k / nee_samples, (k * GOLDEN) % 1.0)
-                with dr.suspend_grad():
-                    ds, em_w = scene.sample_emitter_direction(ref, u_nee + shift - dr.floor(u_nee + shift),
-                                                              False, nee)
-                nee &= ds.pdf != 0
-                shadow_o = ref.spawn_ray(ds.d).o
-                shadow_med = med
-                if dr.hint(has_media, mode="scalar"):
-                    shadow_med = dr.select(nee_surf & si.is_medium_transition(),
-                                           M.lanes.index(si.target_medium(ds.d)), med)
-                shadow_dist = ds.dist * (1 - mi.math.ShadowEpsilon)
-                nee_sampler = sampler if is_primal else sampler.clone()
-                T = transmittance(M, scene, sampler, shadow_o, ds.d, shadow_dist, shadow_med, nee,
-                                  dr.ADMode.Primal)
-                with dr.suspend_grad():
-                    f_s, pdf_s = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(ds.d), nee_surf & nee)
-                with dr.resume_grad(when=not is_primal):
-                    f = f_s
-                    pdf = pdf_s
-                    if dr.hint(has_media, mode="scalar"):
-                        f_p, pdf_p = phase.eval_pdf(phase_ctx, mei, ds.d, sc & nee)
-                        f = dr.select(nee_surf, f_s, f_p)
-                        pdf = dr.select(nee_surf, pdf_s, pdf_p)
-                    w_nee = mis_weight(n_nee * ds.pdf, dr.select(ds.delta, 0.0, pdf)) / n_nee
-                    contrib = beta * f * em_w * T * w_nee
-                    L[nee] = L + dr.detach(contrib if is_primal else -contrib)
-                    if dr.hint(not is_primal, mode="scalar"):
-                        transmittance(M, scene, nee_sampler, shadow_o, ds.d, shadow_dist, shadow_med, nee, mode,
-                                      adj=dr.detach(δL * contrib))
-                        if dr.hint(dr.grad_enabled(contrib), mode="scalar"):
-                            dr.backward(δL * dr.select(nee, contrib, 0.0))
+            L = emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, sc, nee_surf, first,
+                                nee_samples, mode)
 
             # ---- direction sampling: the phase function (detached, re-evaluated attached) or the BSDF
             wo, w, pdf_next = mi.Vector3f(d), mi.Spectrum(0.0), mi.Float(0.0)
