@@ -14,12 +14,15 @@ HERE = pathlib.Path(__file__).resolve().parent
 def write_results(name, result, out_dir=HERE, indent=1):
     """``out_dir/results/<name>.json``: ``result`` over the run metadata (load average at the end added).
 
-    The metadata is taken when the file is written: a script records the load it started at by
-    putting ``loadavg_start`` (``os.getloadavg()`` taken at its start) into ``result``."""
+    The metadata is taken when the file is written, so its own load average at that moment is not
+    kept as the start's: a script records the load it started at by putting ``loadavg_start``
+    (``os.getloadavg()`` taken at its start) into ``result``."""
     from optical_models.io.files import atomic_write_text, run_metadata
     path = pathlib.Path(out_dir) / "results" / ("%s.json" % name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    out = dict(run_metadata(loadavg_end=list(os.getloadavg())), **result)
+    meta = run_metadata(loadavg_end=list(os.getloadavg()))
+    del meta["loadavg_start"]
+    out = dict(meta, **result)
     atomic_write_text(path, json.dumps(out, indent=indent))
     return path
 
