@@ -6,10 +6,12 @@ E + S_1 + S_ms: the ``dvr_single_scatter`` terms plus the grid lookup S_ms, so t
 can only match single scattering if the lookup is nearly free. Scene: the HG cube of
 ``benchmarks.grid_solvers`` (sigma_t 1.5 over [-1, 1]^3, HG g = 0.5, sun), 32x32, grey
 (albedo 0.9: solved on one channel, a one-channel gather texture) and RGB (albedo
-0.9 / 0.8 / 0.7: three channels). For S4, S8, P1 and zonal at ``--resolution`` and both
-``gather`` modes (stochastic: one texel drawn with its trilinear weight; trilinear: the eight
-corners), ``--rounds`` rounds of warm renders are timed side by side in this one process
-(single scattering, stochastic, trilinear, interleaved; mi.render + dr.eval + dr.sync_thread,
+0.9 / 0.8 / 0.7: three channels). For S4, S8, P1 and zonal at ``--resolution`` and three
+gathers (baked: the default, one texel drawn with its trilinear weight, its source baked toward
+the perspective sensor, ``view_baked``; stochastic: the same texel's moments evaluated per sample,
+``view_baked = false``; trilinear: the eight corners' moments), ``--rounds`` rounds of warm renders
+are timed side by side in this one process (single scattering, baked, stochastic, trilinear,
+interleaved; mi.render + dr.eval + dr.sync_thread,
 the first render of each compiled and excluded) and the medians compared: ratio = median
 grid render / median single-scatter render of the same scene, by wall time (``ratio``) and by
 the process's CPU time (``cpu_ratio``: Python's tracing and Dr.Jit's worker threads; less
@@ -23,7 +25,10 @@ as much as the per-step work inside it) and its execution time (``render_kernel_
 itself, without the Python trace before it), texture channels (stored), the packets the stochastic
 lookup fetches per texel (``grid_gather.packets``) and texels fetched per lookup. noise_rel_l2: each
 image's noise at ``--spp`` (relative L2 difference of the last two rounds' images over sqrt 2);
-added_noise = sqrt(noise_stochastic² - noise_trilinear²), the noise the stochastic lookup adds.
+added_noise = sqrt(noise_stochastic² - noise_trilinear²), the noise the stochastic lookup adds
+(``added_noise_baked`` the same for the baked one). baked_rel_l2: the baked source's error, the
+relative L2 difference of the baked and the per-sample (stochastic) images at ``--bake-spp`` with
+the same seed (the same texels drawn), beside their noise there (``bake_noise_rel_l2``).
 
 Run:  python -m benchmarks.grid_gather [--resolution 16] [--spp 16] [--rounds 5]
 Writes benchmarks/results/grid_gather.json and benchmarks/charts/grid_gather.png.
@@ -42,7 +47,8 @@ from optical_models.app import bench
 MODELS = [("S4", "dvr_discrete_ordinates", {"order": 4}), ("S8", "dvr_discrete_ordinates", {"order": 8}),
           ("P1", "dvr_pn", {"order": 1}), ("zonal", "dvr_zonal", {})]
 ALBEDOS = {"grey": 0.9, "rgb": [0.9, 0.8, 0.7]}
-GATHERS = ("stochastic", "trilinear")
+GATHERS = ("baked", "stochastic", "trilinear")
+SETTINGS = {"baked": (True, True), "stochastic": (True, False), "trilinear": (False, False)}   # stochastic, view_baked
 
 
 def scene(albedo, size):
@@ -77,19 +83,19 @@ def paired(times, kind):
     return {"median": float(np.median(r)), "p5": float(np.percentile(boot, 5)), "p95": float(np.percentile(boot, 95))}
 
 
-def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
+def run(label, model, params, albedo_name, size, resolution, spp, rounds, log, bake_spp=256):
     import drjit as dr
     import mitsuba as mi
     sc = scene(ALBEDOS[albedo_name], size)
     ss = mi.load_dict({"type": "dvr_single_scatter"})
     integ = mi.load_dict(dict(type=model, resolution=resolution, **params))
 
-    def render(kind, seed):                 # one solve serves both gathers: only the march is rebuilt
-        if kind != "single_scatter" and integ.stochastic != (kind == "stochastic"):
-            integ.stochastic, integ._cache = kind == "stochastic", (None, None)
-            grid_solvers.timed_render(sc, integ, spp, seed)     # the rebuilt march's first render: not timed
+    def render(kind, seed, n=spp):          # one solve serves every gather: only the march is rebuilt
+        if kind != "single_scatter" and (integ.stochastic, integ.view_baked) != SETTINGS[kind]:
+            (integ.stochastic, integ.view_baked), integ._cache = SETTINGS[kind], (None, None)
+            grid_solvers.timed_render(sc, integ, n, seed)       # the rebuilt march's first render: not timed
         cpu = time.process_time()
-        img, wall = grid_solvers.timed_render(sc, ss if kind == "single_scatter" else integ, spp, seed)
+        img, wall = grid_solvers.timed_render(sc, ss if kind == "single_scatter" else integ, n, seed)
         return img, wall, time.process_time() - cpu
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -110,6 +116,7 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
             for k in times:
                 render(k, 99)                   # (a gather switch rebuilds the march here, not profiled)
                 prof[k].append(kernels(lambda: render(k, 100 + r)))
+        bake = {k: [render(k, s, bake_spp)[0] for s in (7, 8)] for k in GATHERS[:2]}
     med = {k: float(np.median(v)) for k, v in times.items()}
     med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
     channels = int(integ.radiance.shape[-1])
@@ -125,16 +132,21 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log):
            "kernel_ratio": {g: float(np.median([p["render_kernel_ms"] for p in prof[g]]) /
                                      np.median([p["render_kernel_ms"] for p in prof["single_scatter"]]))
                             for g in GATHERS},
-           "texels_per_lookup": {"stochastic": 1, "trilinear": 8},
+           "texels_per_lookup": {"baked": 1, "stochastic": 1, "trilinear": 8},
            "noise_rel_l2": {k: bench.rel_l2(*v) / np.sqrt(2) for k, v in images.items()}}
-    row["added_noise"] = float(np.sqrt(max(row["noise_rel_l2"]["stochastic"] ** 2 - row["noise_rel_l2"]["trilinear"] ** 2, 0)))
-    log("%-5s %-4s solve %6.1f s  ss %.3f s  stochastic %.3f s (x%.2f, cpu x%.2f, kernel x%.2f)  trilinear %.3f s "
-        "(x%.2f, cpu x%.2f)  channels %d -> %s  ops %d / %d / %d  noise %.4f" % (
-            label, albedo_name, row["solve_s"], med["single_scatter"], med["stochastic"], row["ratio"]["stochastic"],
-            row["cpu_ratio"]["stochastic"], row["kernel_ratio"]["stochastic"], med["trilinear"],
-            row["ratio"]["trilinear"], row["cpu_ratio"]["trilinear"],
-            channels, "+".join(map(str, row["packets"])), *(row["kernels"][k]["max_ops"] for k in times),
-            row["added_noise"]))
+    for key, g in (("added_noise", "stochastic"), ("added_noise_baked", "baked")):
+        row[key] = float(np.sqrt(max(row["noise_rel_l2"][g] ** 2 - row["noise_rel_l2"]["trilinear"] ** 2, 0)))
+    row.update(bake_spp=bake_spp, baked_rel_l2=float(np.mean([bench.rel_l2(b, s) for b, s in zip(*bake.values())])),
+               bake_noise_rel_l2={k: bench.rel_l2(*v) / np.sqrt(2) for k, v in bake.items()})
+    log("%-5s %-4s solve %6.1f s  ss %.3f s  baked %.3f s (x%.3f, cpu x%.3f, paired x%.3f [%.3f, %.3f], kernel x%.3f)"
+        "  stochastic x%.3f (cpu x%.3f, kernel x%.3f)  trilinear x%.3f  channels %d -> %s  ops %s  noise +%.4f / +%.4f"
+        "  baked error %.5f (noise %.5f)" % (
+            label, albedo_name, row["solve_s"], med["single_scatter"], med["baked"], row["ratio"]["baked"],
+            row["cpu_ratio"]["baked"], *(row["paired_ratio"]["baked"][f] for f in ("median", "p5", "p95")),
+            row["kernel_ratio"]["baked"], row["ratio"]["stochastic"], row["cpu_ratio"]["stochastic"],
+            row["kernel_ratio"]["stochastic"], row["ratio"]["trilinear"], channels, "+".join(map(str, row["packets"])),
+            " / ".join("%d" % row["kernels"][k]["max_ops"] for k in times), row["added_noise_baked"],
+            row["added_noise"], row["baked_rel_l2"], row["bake_noise_rel_l2"]["stochastic"]))
     dr.flush_kernel_cache()
     dr.flush_malloc_cache()
     return row
@@ -145,7 +157,7 @@ def chart(result):
     rows = result["rows"]
     x = np.arange(len(rows))
     for i, g in enumerate(GATHERS):
-        ax.bar(x + (i - 0.5) * 0.38, [r["ratio"][g] for r in rows], 0.38, label="gather = %s" % g)
+        ax.bar(x + (i - 1) * 0.27, [r["ratio"][g] for r in rows], 0.27, label="gather = %s" % g)
     ax.axhline(1.0, color="k", lw=1, ls="--", label="dvr_single_scatter (target: <= 1)")
     ax.set_xticks(x, ["%s %s" % (r["solver"], r["albedo"]) for r in rows], fontsize=8)
     ax.set_ylabel("warm render time / dvr_single_scatter's (medians)")
@@ -165,17 +177,18 @@ def main(argv=None):
     ap.add_argument("--resolution", type=int, default=16)
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--bake-spp", type=int, default=256)
     ap.add_argument("--models", default=",".join(m[0] for m in MODELS))
     a = ap.parse_args(argv)
     import optical_models as om
     om.use()
     load = list(os.getloadavg())
-    rows = [run(label, model, params, alb, a.size, a.resolution, a.spp, a.rounds, print)
+    rows = [run(label, model, params, alb, a.size, a.resolution, a.spp, a.rounds, print, a.bake_spp)
             for label, model, params in MODELS if label in a.models.split(",") for alb in ALBEDOS]
     result = dict(bench.bench_metadata(a.size, False), loadavg_start=load, size=a.size, resolution=a.resolution,
                   spp=a.spp, rounds=a.rounds, rows=rows,
                   timing="median over rounds of warm mi.render + dr.eval + dr.sync_thread, interleaved "
-                         "single scatter / stochastic / trilinear in one process; wall (ratio) and process CPU "
+                         "single scatter / baked / stochastic / trilinear in one process; wall (ratio) and process CPU "
                          "time (cpu_ratio)")
     write_results("grid_gather", result)
     chart(result)

@@ -5,7 +5,8 @@ The medium resampled on the solver's voxel grid (``fine_samples``, with the
 solvers' terms (``phase_spec``), the emitters as solver lights
 (``scene_lights``: directional, point, constant; any other emitter is refused
 in one line naming it) and the check that no surface lies inside the medium's
-bounding box (``refuse_opaque_inside``), which a grid solve could not see.
+bounding box (``refuse_opaque_inside``), which a grid solve could not see, and whether the march
+samples the medium only inside that box (``bounded``).
 """
 import drjit as dr
 import mitsuba as mi
@@ -134,6 +135,18 @@ def refuse_opaque_inside(scene, medium, name):
             raise InputError("integrator %s: shape %d %r (BSDF %s) lies in the medium's bounding box: the grid "
                              "solvers need null boundaries and no surfaces inside the medium"
                              % (name, number, shape.id() or shape.class_name(), bsdf.class_name() if bsdf else "none"))
+
+
+def bounded(scene, medium):
+    """Whether every point of the medium a march samples lies in its bbox (``media.medium_bbox``): the
+    march clips a heterogeneous medium's segments to it (``media.segment``); a homogeneous medium is
+    unbounded, and is inside its bbox where it is only the interior of shapes (the union of their
+    bboxes), neither a shape's exterior nor a sensor's medium."""
+    if not medium.is_homogeneous():
+        return True
+    same = lambda m: m is not None and m.ptr == medium.ptr
+    return (any(same(s.interior_medium()) for s in scene.shapes()) and not any(same(s.exterior_medium())
+            for s in scene.shapes()) and not any(same(s.get_medium()) for s in scene.sensors()))
 
 
 def fine_samples(scene, medium, resolution):

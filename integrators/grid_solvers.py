@@ -53,6 +53,7 @@ march reads a grad-enabled copy of L_ms; after the replay its gradient is sent
 through the wrapped solve to the medium's parameters (``render_backward``), or
 the solve's tangent is set on it before the march (``render_forward``).
 """
+import contextlib
 import os
 import warnings
 
@@ -63,10 +64,10 @@ import numpy as np
 from optical_models.errors import InputError
 from . import media as _media
 from . import terms as _terms
-from .grid_gather import GridScatter
-from .grid_scene import EMITTER_SAMPLES, MAX_CELLS, fine_samples, parse_resolution, phase_spec, refuse_opaque_inside, scene_lights
+from .grid_gather import GridScatter, camera_view
+from .grid_scene import EMITTER_SAMPLES, MAX_CELLS, bounded, fine_samples, parse_resolution, phase_spec, refuse_opaque_inside, scene_lights
 from .ladder import SINGLE_SCATTER_ROWS, SingleScatter, plugin_doc
-from .params import read_choice, read_number, register_integrator
+from .params import read_bool, read_choice, read_number, register_integrator
 
 
 
@@ -144,7 +145,9 @@ class GridSolverIntegrator(SingleScatter):
         self.emitter_samples = int(read_number(props, n, "emitter_samples", EMITTER_SAMPLES, int, lo=1, hi=4096))
         self.export = props.get("export", "")
         self.stochastic = read_choice(props, n, "gather", "stochastic", ("stochastic", "trilinear")) == "stochastic"
+        self.view_baked = read_bool(props, self.name, "view_baked", True)
         self.solution, self._state, self.radiance, self._grey = None, None, None, False
+        self._view, self._gather = None, None
 
     orders, default_order, methods = (), None, ()
 
@@ -259,9 +262,26 @@ class GridSolverIntegrator(SingleScatter):
         self.marcher(scene)                     # (before any tangents are propagated)
         return graph
 
+    @contextlib.contextmanager
+    def _looking(self, scene, sensor):
+        """While a render of ``sensor`` runs: its view for the baked source (``GridScatter.look_from``)
+        where its camera rays share an origin or a direction and no surface turns them."""
+        if isinstance(sensor, int):
+            sensor = scene.sensors()[sensor]
+        self._view = camera_view(sensor) if self.view_baked else None
+        try:
+            yield
+        finally:
+            self._view = None
+
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        with self._looking(scene, sensor):
+            return super().render(scene, sensor, seed, spp, develop, evaluate)
+
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):
-        graph = self._attach(scene)
-        super().render_backward(scene, params, grad_in, sensor, seed, spp)
+        with self._looking(scene, sensor):
+            graph = self._attach(scene)
+            super().render_backward(scene, params, grad_in, sensor, seed, spp)
         if graph is not None:   # dI/dL_ms from the march, then through the solve to the parameters
             dr.set_grad(graph, dr.grad(self.radiance))
             dr.clear_grad(self.radiance)
@@ -280,7 +300,8 @@ class GridSolverIntegrator(SingleScatter):
         return to_march
 
     def render_forward(self, scene, params, sensor=0, seed=0, spp=0):
-        image = super().render_forward(scene, params, sensor, seed, spp)
+        with self._looking(scene, sensor):
+            image = super().render_forward(scene, params, sensor, seed, spp)
         self._cache = (None, None)   # the forward pass consumed the texture's AD edges
         return image
 
@@ -291,13 +312,18 @@ class GridSolverIntegrator(SingleScatter):
 
     def source(self, scene):
         radiance, bbox = self.solve_scene(scene)
-        return _terms.add(super().source(scene), GridScatter(radiance, bbox, self._texture_channels, self._sh_order,
-                                                                   self._peaks, self.stochastic))
+        medium = self._medium(scene)
+        self._gather = GridScatter(radiance, bbox, medium, self._texture_channels, self._sh_order, self._peaks,
+                                   self.stochastic, bounded(scene, medium))
+        return _terms.add(super().source(scene), self._gather)
 
     def marcher(self, scene):
         if self._cache[0] is scene and not self._solved(scene):
             self._cache = (None, None)   # parameters changed: re-solve
-        return super().marcher(scene)
+        m = super().marcher(scene)
+        # the baked source holds along camera rays only while no surface turns them (the ray's bounce)
+        self._gather.look_from(self._view if m.lit is None or m.draws_only else None)
+        return m
 
     def to_string(self):
         return "%s, resolution=%s, order=%s]" % (super().to_string()[:-1], self.resolution or "auto",
@@ -322,6 +348,12 @@ GRID_ROWS = """\
        - Lookup of the grid in the march: ``stochastic`` (one texel drawn with its trilinear weight:
          the trilinear value in expectation, an eighth of the fetches) or ``trilinear``
          (deterministic) (Default: ``stochastic``)
+     * - view_baked
+       - |bool|
+       - With the stochastic gather and a perspective (no aperture) or orthographic sensor, evaluate
+         the source toward the sensor once per texel and view, so each march sample fetches C values
+         instead of the moments (``grid_gather``; its error is the angle a texel subtends at the
+         sensor); false: the moments per sample (Default: true)
      * - export
        - |string|
        - Write the multiply scattered radiance L_ms as a Mitsuba .vol to this path (Default: none)

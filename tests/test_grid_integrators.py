@@ -243,7 +243,7 @@ def test_every_solver_parameter_in_the_table_is_read():
     values = dict(step_size=0.1, quadrature="linear", jitter=True, rr_threshold=0.01, max_steps=10, surfaces="black",
                   max_depth=2, rr_depth=3, shadows=False, shadow_mode="cache", cache_resolution=8, resolution="4 4 2",
                   max_cells=64, export="", tol=1e-3, max_iter=20, emitter_samples=4, gather="trilinear", stop="max",
-                  directions="product")
+                  directions="product", view_baked=False)
     orders = {"dvr_zonal": None, "dvr_discrete_ordinates": 2, "dvr_pn": 3}
     methods = {"dvr_zonal": "gmres", "dvr_discrete_ordinates": "source_iteration", "dvr_pn": None}
     for cls in (grid_solvers.Zonal, grid_solvers.DiscreteOrdinates, grid_solvers.SphericalHarmonics):
@@ -297,3 +297,33 @@ def test_stochastic_gather_is_the_trilinear_one_in_expectation():
     a, b = means["stochastic"], means["trilinear"]
     t = (a.mean() - b.mean()) / np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
     assert abs(t) < 4.5, (t, a.mean(), b.mean())
+
+
+@pytest.mark.parametrize("sensor,baked,bound", [("perspective", True, 8e-3), ("orthographic", True, 1e-6),
+                                                ("thinlens", False, 0.0)])
+def test_view_baked_source_is_the_per_sample_one(sensor, baked, bound):
+    """The source baked toward the sensor once per texel (``view_baked``, the default) against the
+    moments evaluated per sample (view_baked = false) with the same seed, so the same texels drawn:
+    S4 at 8³ on an HG cube (g = 0.5, the angular moments matter), 24x24, 4 spp. Deterministic (fixed
+    seed). Perspective: the bake takes ω at the texel centre; measured relative L2 2.5e-3 (the image's
+    own noise 0.04), against 0.044 with the view reversed and 0.027 with the sensor's origin twice
+    as far: bound 8e-3. Orthographic: one ω for every ray, measured 0. A thin lens (an aperture)
+    is not baked: the per-sample moments, the same image."""
+    sensor_dict = {"type": sensor, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}}}
+    if sensor != "orthographic":
+        sensor_dict["fov"] = 40
+    if sensor == "thinlens":
+        sensor_dict.update(aperture_radius=0.05, focus_distance=4.0)
+    scene = mi.load_dict({"type": "scene", "sensor": sensor_dict,
+                          "box": {"type": "cube", "bsdf": {"type": "null"},
+                                  "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9,
+                                               "phase": {"type": "hg", "g": 0.5}}},
+                          "sun": {"type": "directional", "direction": [0.3, -1, -0.4], "irradiance": 2.0}})
+    images = {}
+    for view_baked in (True, False):
+        integ = mi.load_dict({"type": "dvr_discrete_ordinates", "order": 4, "resolution": 8, "view_baked": view_baked})
+        images[view_baked] = np.array(mi.render(scene, integrator=integ, spp=4, seed=1))
+        assert (integ._gather.baked is not None) == (baked and view_baked), (sensor, view_baked)
+    assert images[False].max() > 0
+    assert rel_err(images[True], images[False]) <= bound, (sensor, rel_err(images[True], images[False]))
