@@ -17,7 +17,8 @@ Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majora
   scenes at equal cost (``benchmarks/mitsuba_scenes.py``).
 * ``transmittance``: residual ratio tracking of a shadow ray across null-BSDF
   surfaces (their ``eval_null_transmission``) and media changes (closed form
-  exp(-tau·l) in homogeneous media); an opaque surface ends it with T = 0.
+  exp(-tau·l) in homogeneous media); an opaque surface ends it with T = 0. With ``emitted`` it
+  ends at the first surface without a null lobe (or with an emitter) and returns T·L_e there.
 
 In the derivative modes both re-evaluate their weights attached and
 back-propagate them with the replayed remaining radiance (path replay,
@@ -209,7 +210,7 @@ def _roulette(sampler, T, active):
 
 
 @dr.syntax
-def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
+def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None, emitted=False):
     """Residual ratio tracking of T along o + t·d, t < dist, across null surfaces and media changes.
 
     Per cell, the minorant c (control) is integrated exactly, exp(-c·l), and tentative
@@ -218,12 +219,17 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
     majorant (3-8% less image variance on Mitsuba's heterogeneous scenes for 2-5% more time,
     measured side by side at SHADOW_RESIDUAL 1, 2, 3); a homogeneous medium is thus exact.
     With ``adj`` (the contribution T multiplies) in backward mode, back-propagates δL·adj·dr/r
-    for every factor r (``adj`` already holds δL)."""
+    for every factor r (``adj`` already holds δL).
+
+    ``emitted``: the ray ends at the first surface that has an emitter or no null lobe (the
+    environment where it escapes) and T·L_e of that surface is returned: the emission the ray
+    would meet going straight on, with T estimated as for a shadow ray."""
     is_primal = mode == dr.ADMode.Primal
     tab, lanes = M.tables, M.lanes
     o, d, med, active = mi.Point3f(o), mi.Vector3f(d), mi.UInt32(med), mi.Bool(active)
     rem = mi.Float(dist)
     T = mi.Spectrum(1.0)
+    R = mi.Spectrum(0.0)
     while active:
         shadow_ray = mi.Ray3f(o, d)
         shadow_ray.maxt = rem
@@ -267,10 +273,14 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None):
                         rt &= dr.any(T != 0)
                         tau[col] = -dr.log(1 - sampler.next_1d(col))
         cross = active & (si.t < rem)
+        if dr.hint(emitted, mode="scalar"):
+            stop = active & ~(cross & mi.has_flag(si.bsdf().flags(), mi.BSDFFlags.Null) & (si.emitter(scene) == None))
+            R[stop] = T * si.emitter(scene, stop).eval(si, stop)
+            cross &= ~stop
         T[cross] = T * si.bsdf().eval_null_transmission(si, cross)
         rem[cross] = rem - si.t
         o[cross] = si.spawn_ray(d).o
         if dr.hint(len(lanes) > 0, mode="scalar"):
             med[cross & si.is_medium_transition()] = lanes.index(si.target_medium(d))
         active &= cross & dr.any(T != 0)
-    return T
+    return R if emitted else T

@@ -72,10 +72,41 @@ def only_pure_null(scene):
     return all(dr.all(passes_straight(shape.bsdf(), True)) for shape in scene.shapes())
 
 
+def crossable(bsdf, hit):
+    """Where a hit BSDF has a null lobe and no smooth one (a pure null boundary, a thin dielectric):
+    no emitter sample is drawn there, so a ray that takes the null lobe can go on in place."""
+    hit = mi.Bool(hit)
+    null, _, smooth = _flags(bsdf, hit)
+    return hit & null & ~smooth
+
+
 def null_boundaries(scene):
-    """Per shape that bounds a medium: whether it is a pure null surface."""
-    return [bool(dr.all(passes_straight(shape.bsdf(), True))) for shape in scene.shapes()
-            if shape.interior_medium() is not None or shape.exterior_medium() is not None]
+    """Per shape that bounds a medium: (whether it is a pure null surface, whether it is ``crossable``)."""
+    return [(bool(dr.all(passes_straight(shape.bsdf(), True))), bool(dr.all(crossable(shape.bsdf(), True))))
+            for shape in scene.shapes() if shape.interior_medium() is not None or shape.exterior_medium() is not None]
+
+
+def emitters_in_media(scene):
+    """Whether some emitter shape meets the box of a shape that bounds a medium (it may be seen through
+    the medium), and no emitter shape has a null lobe (a view of it ends there)."""
+    boxes = [mi.ScalarBoundingBox3f(s.bbox()) for s in scene.shapes() if s.interior_medium() is not None]
+    lights = [s for s in scene.shapes() if s.emitter() is not None]
+    inside = any(b.overlaps(mi.ScalarBoundingBox3f(s.bbox())) for s in lights for b in boxes)
+    return inside and not any(dr.all(mi.has_flag(s.bsdf().flags(), mi.BSDFFlags.Null)) for s in lights)
+
+
+def null_lobe(sampler, si, hit):
+    """(crossed, weight, pending, bs, w) at the ``crossable`` hits ``hit``. A pure null boundary is
+    crossed with weight 1 and draws nothing; any other BSDF is sampled once (``bsdf.sample``, the
+    draws the vertex would make): its null lobe is crossed with the sample's weight w; where another
+    lobe was drawn the sample (bs, w) is ``pending``: the vertex must take it instead of sampling again."""
+    bsdf = si.bsdf()
+    null, delta, smooth = _flags(bsdf, hit)
+    pure = mi.Bool(hit) & pure_null(null, delta, smooth)
+    lobes = mi.Bool(hit) & ~pure
+    bs, w = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(lobes), sampler.next_2d(lobes), lobes)
+    took = lobes & (bs.pdf > 0) & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
+    return pure | took, dr.select(took, w, 1.0), lobes & ~took, bs, w
 
 
 def unlit_draws(sampler):

@@ -403,3 +403,76 @@ def test_transfer_function_tau_gradient(tf_scene):
 
 
 # ---------------------------------------------------------------- scenes with surfaces
+
+
+def _glass_scene(size=16):
+    """A diffuse floor, an envmap-like constant sky, and a homogeneous medium inside a thin-dielectric
+    sphere that holds a small area-light sphere (an emitter seen through the medium)."""
+    T = mi.ScalarTransform4f
+    return mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at([0, -4.5, 1.2], [0, 0, 0], [0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent"}},
+        "sky": {"type": "constant", "radiance": 0.3},
+        "floor": {"type": "rectangle", "to_world": T().translate([0, 0, -1.05]).scale(3),
+                  "bsdf": {"type": "diffuse", "reflectance": 0.5}},
+        "ball": {"type": "sphere", "radius": 1.0, "bsdf": {"type": "thindielectric", "int_ior": 1.33},
+                 "interior": {"type": "homogeneous", "sigma_t": 1.5, "albedo": 0.9}},
+        "bulb": {"type": "sphere", "radius": 0.2, "to_world": T().translate([0.3, 0.0, 0.2]),
+                 "bsdf": {"type": "diffuse", "reflectance": 0.0},
+                 "emitter": {"type": "area", "radiance": 6.0}}})
+
+
+def _without_shortcuts(monkeypatch, crossing=True, view=True):
+    """dvr_multiple_mc with the thin-dielectric crossing in place (``crossing``) and the sensor's
+    straight view into a medium (``view``) turned off: boundaries report as volpath's loop sees them."""
+    import integrators.multiple_mc as mmc
+    nb = mmc.null_boundaries
+    if crossing:
+        monkeypatch.setattr(mmc, "null_boundaries", lambda scene: [(p, p) for p, _ in nb(scene)])
+    if view:
+        monkeypatch.setattr(mmc, "emitters_in_media", lambda scene: False)
+
+
+def test_thin_dielectric_crossing_in_place_is_exact(monkeypatch):
+    """A ray that takes a thin dielectric's null lobe goes on in the same loop iteration, with the
+    draws the next iteration would make in the same order: the image equals the one without the
+    shortcut up to float rounding (the crossing spawns along d instead of to_world(bs.wo))."""
+    scene = _glass_scene()
+    integ = lambda: mi.load_dict({"type": "dvr_multiple_mc"})
+    with monkeypatch.context() as m:
+        _without_shortcuts(m, crossing=False)
+        fast = np.array(mi.render(scene, integrator=integ(), spp=4, seed=5))
+    with monkeypatch.context() as m:
+        _without_shortcuts(m)
+        slow = np.array(mi.render(scene, integrator=integ(), spp=4, seed=5))
+    assert fast.mean() > 0.05
+    assert np.abs(fast - slow).max() < 1e-4 * max(1.0, np.abs(slow).max())
+
+
+def test_emission_seen_through_medium_vs_volpath():
+    """An area light inside a medium behind a thin dielectric: the sensor's straight view scores
+    T·L_e of what it meets (``transmittance(emitted=True)``) instead of its free flight's Bernoulli,
+    so the spread drops (0.55x volpath's per-pixel spread at max_depth 1, emission only, on this
+    scene); same image as volpath (z-tests at Z_CRIT) at max_depth 1 and unbounded."""
+    scene = _glass_scene(12)
+    for md in (1, -1):
+        ours = mc_batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": md}), 32, 4, 700 + md)
+        ref = mc_batches(scene, mi.load_dict({"type": "volpath", "max_depth": md}), 32, 4, 710 + md)
+        assert ours.mean() > 0.05
+        assert np.abs(z_tests(ours, ref, tile=4)).max() < Z_CRIT
+        if md == 1:
+            assert ours.std(0).mean() < 0.75 * ref.std(0).mean()
+
+
+def test_extinction_gradient_seen_through_medium():
+    """d(mean image)/d(sigma_t) where the sensor sees the light through the medium (the view's
+    transmittance is replayed attached): AD against central differences, z-test at Z_CRIT."""
+    from test_multiple_mc_surfaces import _scalar_ad_fd
+    scene = _glass_scene(8)
+    integ = mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 4})
+    ad, fd = _scalar_ad_fd(scene, integ, "sigma_t.value.value", 0.15, range(12), 64)
+    z = (ad.mean() - fd.mean()) / np.sqrt(ad.var(ddof=1) / len(ad) + fd.var(ddof=1) / len(fd))
+    assert ad.mean() < 0 and abs(ad.mean()) > 4 * ad.std(ddof=1) / np.sqrt(len(ad)), ad
+    assert abs(z) < Z_CRIT, (ad, fd)
