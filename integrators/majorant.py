@@ -33,11 +33,12 @@ def block_ranges(n, cells):
     return np.clip(lo, 0, n - 1), np.clip(hi, 0, n - 1)
 
 
-def block_max(data, res, reduce=np.max):
+def block_max(data, res, reduce=np.max, channels=False):
     """Conservative block maxima (``reduce=np.min``: minima) over every voxel whose
-    trilinear support touches a block, of a grid [z, y, x] or [z, y, x, C] -> [rz, ry, rx]."""
+    trilinear support touches a block, of a grid [z, y, x] or [z, y, x, C] -> [rz, ry, rx]
+    (``channels``: [z, y, x, C] -> [rz, ry, rx, C], per channel)."""
     a = np.asarray(data, dtype=np.float32)
-    if a.ndim == 4:
+    if a.ndim == 4 and not channels:
         a = reduce(a, axis=3)
     for axis, cells in zip((2, 1, 0), res):            # res is (rx, ry, rz)
         lo, hi = block_ranges(a.shape[axis], cells)
@@ -95,7 +96,7 @@ def _verify(medium, bbox, res, grid, low, n=1 << 14, seed=7):
     cell = np.minimum((u * np.array(res)).astype(np.int64), np.array(res) - 1)
     idx = cell[:, 2], cell[:, 1], cell[:, 0]
     return bool(np.all(st.max(axis=0) <= grid[idx] * (1 + 1e-5) + 1e-6)
-                and np.all(st.min(axis=0) >= low[idx] * (1 - 1e-5) - 1e-6))
+                and np.all(st.T >= low[idx].reshape(n, -1) * (1 - 1e-5) - 1e-6))
 
 
 def _homogeneous_range(medium):
@@ -120,7 +121,8 @@ def _volume_range(medium, params, bbox):
 
 def medium_grid(scene, medium, cells, boundary_bbox):
     """(bbox or None for unbounded, res (rx, ry, rz), majorant, minorant) of one medium;
-    the grids are numpy [rz, ry, rx] bounds of max- and min-channel extinction."""
+    the grids are numpy [rz, ry, rx] bounds of max- and min-channel extinction (the minorant of a
+    grid volume per channel, [rz, ry, rx, C])."""
     if medium.is_homogeneous():
         return (None, (1, 1, 1)) + _homogeneous_range(medium)
     if hasattr(medium, "majorant_grid"):
@@ -139,7 +141,7 @@ def medium_grid(scene, medium, cells, boundary_bbox):
         return (bbox, (1, 1, 1)) + _volume_range(medium, params, bbox)
     data = np.array(params[key]) * float(params["scale"]) if "scale" in params else np.array(params[key])
     res = grid_resolution(bbox.extents(), data.shape[2::-1], cells)
-    grid, low = block_max(data, res), block_max(data, res, np.min)
+    grid, low = block_max(data, res), block_max(data, res, np.min, channels=True)
     if not _verify(medium, bbox, res, grid, low):
         warnings.warn("dvr_multiple_mc: medium %r: sampled extinction exceeds the block bounds "
                       "(rotated volume?); using one global majorant" % medium.id())
@@ -151,10 +153,12 @@ def medium_grid(scene, medium, cells, boundary_bbox):
 class MajorantTables:
     """Per-medium grid parameters gathered by medium index inside the kernel; ``homogeneous``
     flags the closed-form media; ``tracked`` / ``closed_form``: some medium is not / is homogeneous;
-    ``chromatic``: some homogeneous medium's channels differ."""
+    ``chromatic``: some homogeneous medium's channels differ. The minorant holds one value per
+    channel and cell (a grey minorant repeated)."""
 
     def __init__(self, entries):
-        bmin, bext, res, off, unb, data, low = [[0.0] * 3], [[1.0] * 3], [[1] * 3], [0], [True], [0.0], [0.0]
+        nc = dr.size_v(mi.Spectrum)
+        bmin, bext, res, off, unb, data, low = [[0.0] * 3], [[1.0] * 3], [[1] * 3], [0], [True], [0.0], [0.0] * nc
         homogeneous, chromatic = [False], False
         for bbox, r, grid, lgrid, hom, chrom in entries:
             chromatic |= chrom
@@ -166,7 +170,9 @@ class MajorantTables:
             off.append(len(data))
             unb.append(unbounded)
             data += list(np.asarray(grid, np.float32).ravel())
-            low += list(np.minimum(np.asarray(lgrid, np.float32), grid).ravel())
+            g = np.asarray(grid, np.float32)
+            lg = np.asarray(lgrid, np.float32).reshape(g.shape + (-1,))
+            low += list(np.minimum(np.broadcast_to(lg, g.shape + (nc,)), g[..., None]).ravel())
         t = np.array
         self.bmin = mi.Point3f(*t(bmin, np.float32).T)
         self.bext = mi.Vector3f(*t(bext, np.float32).T)
@@ -197,12 +203,12 @@ def dda_start(tab, idx, o, d, t0, active):
 
 
 def dda_majorant(tab, idx, cell, active, minorant=False):
-    """Majorant of the cell (with ``minorant``: the pair (majorant, minorant))."""
+    """Majorant of the cell (with ``minorant``: the pair (majorant, per-channel minorant))."""
     res = dr.gather(mi.Vector3i, tab.res, idx, active)
     lin = dr.gather(mi.UInt32, tab.offset, idx, active) + \
         mi.UInt32((cell.z * res.y + cell.y) * res.x + cell.x)
     maj = dr.gather(mi.Float, tab.data, lin, active)
-    return (maj, dr.gather(mi.Float, tab.low, lin, active)) if minorant else maj
+    return (maj, dr.gather(mi.Spectrum, tab.low, lin, active)) if minorant else maj
 
 
 def dda_advance(tab, idx, d, cell, t_next, cross, seg_end, t1):

@@ -213,11 +213,12 @@ def _roulette(sampler, T, active):
 def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None, emitted=False):
     """Residual ratio tracking of T along o + t·d, t < dist, across null surfaces and media changes.
 
-    Per cell, the minorant c (control) is integrated exactly, exp(-c·l), and tentative
-    collisions at rate mu' - c weigh (mu' - tau)/(mu' - c) (Novák et al. 2014), with
-    mu' = c + SHADOW_RESIDUAL·(mu - c): weights nearer 1 than at the free flights' tight
-    majorant (3-8% less image variance on Mitsuba's heterogeneous scenes for 2-5% more time,
-    measured side by side at SHADOW_RESIDUAL 1, 2, 3); a homogeneous medium is thus exact.
+    Per cell, the minorant c_k of each channel k (control) is integrated exactly,
+    exp(-c_k·l), and tentative collisions at rate lambda = SHADOW_RESIDUAL·(mu - min_k c_k)
+    weigh 1 - (tau_k - c_k)/lambda (Novák et al. 2014): weights nearer 1 than at the free
+    flights' tight majorant (3-8% less image variance on Mitsuba's heterogeneous scenes for 2-5%
+    more time, measured side by side at SHADOW_RESIDUAL 1, 2, 3); a homogeneous medium is thus
+    exact.
     With ``adj`` (the contribution T multiplies) in backward mode, back-propagates δL·adj·dr/r
     for every factor r (``adj`` already holds δL).
 
@@ -253,19 +254,19 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None, em
                 while rt:
                     with dr.resume_grad(when=not is_primal):
                         maj, ctl = dda_majorant(tab, med, cell, rt, minorant=True)
-                        maj = ctl + SHADOW_RESIDUAL * (maj - ctl)
+                        rate = SHADOW_RESIDUAL * (maj - dr.min(ctl))
                         seg_end = dr.minimum(dr.min(t_next), t1)
-                        dtau = (maj - ctl) * (seg_end - t)
+                        dtau = rate * (seg_end - t)
                         col = rt & (dtau > tau)
                         cross = rt & ~col
-                        t_new = dr.select(col, t + tau / (maj - ctl), seg_end)
+                        t_new = dr.select(col, t + tau / rate, seg_end)
                         T[rt] = T * dr.exp(-ctl * (t_new - t))
                         tau[cross] = tau - dtau
                         t[rt] = t_new
                         cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
                         rt &= alive
                         st, _, _ = lanes.properties(med, o + d * t, col)
-                        r = (maj - st) / (maj - ctl)
+                        r = 1 - (st - ctl) / rate
                         if dr.hint(not is_primal and adj is not None and dr.grad_enabled(r), mode="scalar"):
                             dr.backward(r * dr.detach(dr.select(col & (r != 0), adj / r, 0.0)))
                         T[col] = T * dr.detach(r)

@@ -155,6 +155,13 @@ def test_block_max_is_conservative():
     c = cell[:, 2], cell[:, 1], cell[:, 0]
     assert np.all(val <= hi[c] + 1e-6) and np.all(val >= lo[c] - 1e-6)
     assert block_ranges(8, 8)[0][0] == 0 and block_ranges(8, 8)[1][-1] == 7
+    # per channel (the shadow rays' controls): channel k of an RGB grid against its own minima
+    rgb = np.stack([data, 0.5 * data[::-1], data ** 2], -1)
+    lo3 = block_max(rgb, res, np.min, channels=True)
+    assert lo3.shape == (2, 4, 3, 3)
+    for k in range(3):
+        assert np.array_equal(lo3[..., k], block_max(rgb[..., k], res, np.min))
+    assert np.array_equal(block_max(rgb, res, np.min), lo3.min(-1))
 
 
 def test_params_and_registration():
