@@ -60,9 +60,21 @@ where the collided source stays concentrated near the light: ``solve_ordinates``
     each matvec one linearised sweep.  T is affine except for the negative-flux fix-up, so one
     Newton step usually suffices; stop when max|T(psi) - psi| <= tol·max|T(psi)|, then one more
     source iteration.
+  - ``accelerate`` 'dsa' (default): GMRES is left-preconditioned by diffusion synthetic acceleration
+    (``dsa.py``: after each sweep a P1 diffusion solve on the same grid for the scalar-flux error,
+    added isotropically), GMRES on (I + C)(I - T') to a relative 2-norm residual tol, restart
+    ``DSA_RESTART``, and each Newton step ends with one plain sweep.  Source iteration itself is
+    not accelerated: on the 32³ smoke of ``benchmarks.grid_solvers`` (S8, cells up to optical depth
+    12) DSA-accelerated source iteration diverges (its changes grow by 1.07 per sweep, the error
+    largest in cells of optical depth 6: the diffusion operator is not the sweep's, "inconsistent"
+    DSA), while inside GMRES it converges.  Measured there (S8, tol 3e-3, stop 'max'; error of the
+    scalar flux phi against a tol-1e-6 GMRES solve, relative L2): source iteration 24 sweeps 2.2e-3,
+    31 sweeps 7.7e-4; unaccelerated GMRES from the first sweep 1 + 6 matvecs + 1 sweep 6.7e-3, 1 + 8 + 1
+    2.0e-3; DSA-GMRES 1 + 4 + 1 2.6e-3, 1 + 5 + 1 8.1e-4; after the 4-sweep probe, DSA 1 + 3 + 1 2.2e-3.
   - 'auto' (default): the first 4 source iterations measure rho from the ratios of their changes
     (a power iteration on K, Aitken-extrapolated: ``_probe``; info['spectral_radius']) and are kept;
-    source iteration if rho < ``rho_switch`` (0.9), else GMRES (as solve_zonal does).  The probe's rho
+    source iteration if rho < ``rho_switch`` (default ``RHO_SWITCH``: 0.6 with DSA, 0.9 without), else
+    GMRES (as solve_zonal does).  The probe's rho
     rises towards the true one from below, so source iteration measures its contraction again every
     16 sweeps and hands over to GMRES above rho_switch (``_source_iteration``).
   ``iterations`` counts sweeps (source iteration) or sweeps + GMRES matvecs (gmres).  Gradients:
@@ -88,11 +100,14 @@ import numpy as np
 import optimistix as optx
 
 from optical_models.errors import InputError
-from . import first_collision, grid, krylov, sweep
+from . import dsa, first_collision, grid, krylov, sweep
 from .quadrature import directions as quadrature_set, level_symmetric  # noqa: F401 (tests use ordinates.level_symmetric)
 
 METHODS = ("auto", "source_iteration", "gmres")
 STOPS = ("elementwise", "max")
+ACCELERATIONS = ("dsa", None)
+DSA_RESTART = 10          # GMRES restart of the DSA-preconditioned solve (11 Krylov vectors of psi's size)
+RHO_SWITCH = {"dsa": 0.6, None: 0.9}    # method 'auto': GMRES above this measured rho (default rho_switch)
 PROBE = 4                  # source iterations that estimate the spectral radius for method='auto'
 WATCH = 16                 # method='auto': source iterations between two measurements of the contraction
 
@@ -158,12 +173,19 @@ def _probe(dims, args, psi, steps):
 # empty JAX cache 44.7 s -> 14.9 s (compilation 12.8 -> 9.3 s), with the persistent cache filled 40.0 s ->
 # 6.6 s.  The phase-matrix product (80x80 per cell) is 5-30 ms of a sweep: the wavefront steps are the cost.
 @functools.lru_cache(maxsize=8)
-def _transport(dims):
+def _transport(dims, spacing=None):
     """T(psi, args) = Sweep(q0 + a·tau·P psi), args = (q0, b, a·tau, P, cf, mask, gather, back, c): one
-    source iteration (b, cf: ``sweep.sweep_coefficients``; mask, gather, back: ``sweep.wavefronts``)."""
+    source iteration (b, cf: ``sweep.sweep_coefficients``; mask, gather, back: ``sweep.wavefronts``).
+    With the grid's ``spacing`` the diffusion-accelerated T_dsa(psi) = T(psi) + F(T(psi) - psi)/4π
+    (``dsa.correction``; args then end with (sigma_a, D, w) from ``dsa.operator``), which has T's fixed
+    point (F(0) = 0)."""
     def T(psi, args):
         q0, b, scat, P, cf = args[:5]
-        return sweep.sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:])
+        nxt = sweep.sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:9])
+        if spacing is None:
+            return nxt
+        sig_a, D, w = args[9]
+        return nxt + dsa.correction((sig_a, D), spacing, w, scat, nxt - psi)[None]
     return T
 
 
@@ -188,22 +210,32 @@ def _source_iteration(dims, cst, transport, solver, psi, args, adj, left, rho_sw
             return psi, done, None
 
 
-@functools.partial(jax.jit, static_argnums=(0, 2))
-def _newton_krylov(dims, args, restart, max_sweeps, psi, tol):
+@functools.partial(jax.jit, static_argnums=(0, 2, 6))
+def _newton_krylov(dims, args, restart, max_sweeps, psi, tol, spacing=None):
     """Solve psi = T(psi) by Newton steps psi += (I - T')^-1 (T(psi) - psi) with GMRES (each matvec one
     linearised sweep).  T is affine but for the negative-flux fix-up, so one step usually suffices;
-    stop when max|T(psi) - psi| <= tol·max|T(psi)|.  Returns (psi, sweeps incl. matvecs, ok)."""
+    stop when max|T(psi) - psi| <= tol·max|T(psi)|.  Returns (psi, sweeps incl. matvecs, ok).
+
+    With the grid's ``spacing``, T is the diffusion-accelerated T_dsa (``_transport``; args end with
+    ``dsa.operator``'s fields): GMRES on (I + C)(I - T') (left-preconditioned by DSA) to a relative
+    2-norm residual tol, and each Newton step ends with one plain sweep of its result, which removes
+    the negative radiance GMRES leaves in near-empty cells (there T_dsa(psi) - psi stayed at ~2% of
+    max psi where the swept result was converged to 2e-4; ``solve_ordinates``' docstring)."""
     def T(p):
-        return _transport(dims)(p, args)
+        return _transport(dims, spacing)(p, args)
 
     def step(st):
         p, sweeps, _ = st
         fx, lin = jax.linearize(T, p)
         r = fx - p
         ok = jnp.max(jnp.abs(r)) <= tol * jnp.max(jnp.abs(fx))
-        d, mv, _ = krylov.gmres(lambda v: v - lin(v), r, 0.5 * tol * jnp.max(jnp.abs(fx)), restart,
-                       jnp.where(ok, 0, max_sweeps - sweeps - 1))
-        return p + d, sweeps + 1 + mv, ok
+        target = tol * jnp.linalg.norm(fx) if spacing is not None else 0.5 * tol * jnp.max(jnp.abs(fx))
+        d, mv, _ = krylov.gmres(lambda v: v - lin(v), r, target, restart,
+                                jnp.where(ok, 0, max_sweeps - sweeps - 1 - (spacing is not None)))
+        if spacing is None:
+            return p + d, sweeps + 1 + mv, ok
+        p = jax.lax.cond(ok, lambda q: q, lambda q: _transport(dims)(q, args), p + d)
+        return p, sweeps + 1 + mv + jnp.where(ok, 0, 1), ok
 
     p, sweeps, ok = jax.lax.while_loop(lambda st: ~st[2] & (st[1] < max_sweeps), step,
                                        (psi, jnp.asarray(0), jnp.asarray(False)))
@@ -233,7 +265,7 @@ def _sources(order, kind, phase, shape, scat, emission, components, fluence, q1_
 def _fields(dims, shape, V, psi, args, wj, flux, dirs, sig, phi_d, phi_sky, emission):
     """One more sweep of psi (its relative residual and the escaping power) and the solution's fields."""
     q0, b, scat, P, cf = args[:5]
-    nxt, faces = sweep.sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:], faces=True)
+    nxt, faces = sweep.sweep(dims, q0 + scat[None] * jnp.einsum("kl,lnc->knc", P, psi), b, cf, *args[5:9], faces=True)
     fluence_c = jnp.einsum("k,knc->nc", wj, psi)
     return {"residual": jnp.max(jnp.abs(nxt - psi)) / jnp.maximum(jnp.max(jnp.abs(nxt)), 1e-30),
             "escape": jnp.einsum("k,ka,akc->c", wj, flux, faces),
@@ -251,13 +283,14 @@ def _max_optical_depth(medium):
 
 
 def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4, max_iter=200,
-                    method="auto", rho_switch=0.9, restart=30, warn_ray_effects=True, sky_directions=64,
-                    stop="elementwise", fine=None, quadrature="lqn"):
+                    method="auto", rho_switch=None, restart=30, warn_ray_effects=True, sky_directions=64,
+                    stop="elementwise", fine=None, quadrature="lqn", accelerate="dsa"):
     """Discrete-ordinates solve of a GridMedium (see the module docstring); returns a grid.Solution.
 
     order: N of the quadrature set (2, 4, 6, 8, 12, 16); quadrature: 'lqn' (level-symmetric) or
     'product' (double-Gauss polar x azimuths, ``quadrature.product``); phase: 'isotropic', ('hg', g) or 'blinn';
     method: 'auto', 'source_iteration' or 'gmres' (module docstring; rho_switch, restart);
+    accelerate: 'dsa' (GMRES preconditioned by diffusion synthetic acceleration, ``dsa.py``) or None;
     tol: relative change (source iteration) or relative residual (gmres) of the collided radiance;
     stop: source iteration's test of that change, 'elementwise' (|Δpsi| <= tol·|psi| + 1e-3·tol·max psi
     in every cell and direction) or 'max' (max|Δpsi| <= tol·max psi, psi of the first sweep);
@@ -273,6 +306,9 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
                          % (method,))
     if stop not in STOPS:
         raise InputError("solve_ordinates: field 'stop': %r is not 'elementwise' or 'max'" % (stop,))
+    if accelerate not in ACCELERATIONS:
+        raise InputError("solve_ordinates: field 'accelerate': %r is not 'dsa' or None" % (accelerate,))
+    rho_switch = RHO_SWITCH[accelerate] if rho_switch is None else rho_switch
     t0 = time.perf_counter()
     dirs, wts = quadrature_set(order, quadrature)
     grid.phase_eval(phase, jnp.zeros(1))                             # validates the phase
@@ -316,7 +352,7 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     args = (q0, b, scat, P, cf, mask, gather, back, cu)
     # forward solve on constants; the implicit adjoint of the last fixed-point step carries gradients
     cst = tuple(jax.lax.stop_gradient(v) for v in args)
-    psi = sweep.sweep(dims, cst[0], cst[1], *cst[4:])
+    psi = sweep.sweep(dims, cst[0], cst[1], *cst[4:9])
     scale = jnp.max(jnp.abs(psi)) + 1e-30
     rho, probe = None, 0
     if method == "auto":       # the first source iterations measure rho (< 2 of them: source iteration)
@@ -334,7 +370,13 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
         if ok is None:        # 'auto' measured a slower contraction than its probe: GMRES finishes
             method = "gmres"
     if method == "gmres":
-        psi, done, _ = _newton_krylov(dims, cst, restart, max(max_iter - steps - 1, 0), psi, tol)
+        if accelerate == "dsa":
+            acc = jax.lax.stop_gradient(dsa.operator(medium, dsa.mean_cosine(phase)))
+            psi, done, _ = _newton_krylov(dims, cst + ((acc[0], acc[1], wj),), min(restart, DSA_RESTART),
+                                          max(max_iter - steps - 1, 0),
+                                          psi, tol, medium.spacing)
+        else:
+            psi, done, _ = _newton_krylov(dims, cst, restart, max(max_iter - steps - 1, 0), psi, tol)
         ok = None
         # one more source iteration: the verified result, and gradients
         psi = optx.fixed_point(transport, solver, psi, args, max_steps=1, throw=False, adjoint=adj).value
