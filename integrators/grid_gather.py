@@ -159,15 +159,15 @@ class GridScatter:
         f = [c - l for c, l in zip(x, lo)]
         # axis by axis, texel floor(X) + 1 where u falls in the first frac(X) of what the previous
         # axes' draws left of [0, 1), [start, start + width): u is uniform there, whatever they drew
-        up = [u < f[0]]
-        start, width = dr.select(up[0], 0.0, f[0]), dr.select(up[0], f[0], 1 - f[0])
+        up0 = u < f[0]
+        start, width = dr.select(up0, 0.0, f[0]), dr.select(up0, f[0], 1 - f[0])
         w = width * f[1]
-        up.append(u < start + w)
-        start, width = dr.select(up[1], start, start + w), dr.select(up[1], w, width - w)
-        up.append(u < dr.fma(width, f[2], start))
-        i = [l + dr.select(b, 1.0, 0.0) for l, b in zip(lo, up)]
+        split = start + w
+        up1 = u < split
+        up2 = u < dr.fma(dr.select(up1, w, width - w), f[2], dr.select(up1, start, split))
         nx, ny, _ = (n + 2 for n in self.res)               # the packets' grid: one texel of padding
-        index = mi.UInt32(dr.fma(dr.fma(i[2], ny, i[1]), nx, i[0]))    # exact in float (< 2^24)
+        index = dr.fma(dr.fma(lo[2], ny, lo[1]), nx, lo[0])       # exact in float (< 2^24)
+        index = mi.UInt32(index + dr.select(up0, 1.0, 0.0) + dr.select(up1, nx, 0.0) + dr.select(up2, nx * ny, 0.0))
         out = []
         for values, n in parts:
             packet = dr.gather(mi.ArrayXf, values, index, active, shape=(n, dr.width(index)))
@@ -240,4 +240,4 @@ class _Baked:
 
     def __call__(self, ctx, p, wi, sigma_t, albedo, emission, medium, active):
         g = self.grid
-        return albedo * sigma_t * g.spectrum(g.lookup(ctx, mi.Point3f(dr.detach(p)), active, g.baked, g.channels))
+        return albedo * sigma_t * g.spectrum(g.lookup(ctx, p, active, g.baked, g.channels))   # (p: not differentiated)

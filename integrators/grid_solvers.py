@@ -313,15 +313,17 @@ class GridSolverIntegrator(SingleScatter):
     def source(self, scene):
         radiance, bbox = self.solve_scene(scene)
         medium = self._medium(scene)
-        self._gather = GridScatter(radiance, bbox, medium, self._texture_channels, self._sh_order, self._peaks,
-                                   self.stochastic, bounded(scene, medium))
-        return _terms.add(super().source(scene), self._gather)
+        return _terms.add(super().source(scene), GridScatter(radiance, bbox, medium, self._texture_channels,
+                                                             self._sh_order, self._peaks, self.stochastic,
+                                                             bounded(scene, medium)))
 
     def marcher(self, scene):
         if self._cache[0] is scene and not self._solved(scene):
             self._cache = (None, None)   # parameters changed: re-solve
         m = super().marcher(scene)
-        # the baked source holds along camera rays only while no surface turns them (the ray's bounce)
+        # this march's gather (``source``); the baked source holds along camera rays only while no
+        # surface turns them (the ray's bounce)
+        self._gather = m.source.terms[-1]
         self._gather.look_from(self._view if m.lit is None or m.draws_only else None)
         return m
 
