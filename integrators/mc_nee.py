@@ -1,11 +1,27 @@
 """Next-event estimation of dvr_multiple_mc: emitter samples from a medium or surface vertex.
 
-``emitter_samples`` draws the vertex's emitter samples (``n`` of them, stratified: one random
-shift of the points (k/n, k·0.618 mod 1)), traces each shadow ray with
-``mc_tracking.transmittance`` and adds beta·f·L_e·T·w to L, with f the phase function (medium
-vertex) or the BSDF (surface vertex) and w the power-heuristic MIS weight against phase or BSDF
-sampling for n emitter samples. In the derivative modes the phase value and the transmittance
-are re-evaluated attached and back-propagated with δL (path replay).
+``emitter_samples`` draws the vertex's emitter samples, traces each shadow ray with
+``mc_tracking.transmittance`` and adds beta·f·L_e·T·w·W to L, with f the phase function (medium
+vertex) or the BSDF (surface vertex), w the power-heuristic MIS weight against phase or BSDF
+sampling for n emitter samples (computed from the emitter's own pdf, as the emitter hits after
+BSDF sampling are) and W the resampling weight (1 at medium vertices).
+
+* **Medium vertices:** n samples at the path's first real vertex, one elsewhere, stratified (one
+  random shift of the points (k/n, k·0.618 mod 1)).
+* **Surface vertices** (no delta emitter in the scene): resampled importance sampling (RIS,
+  Talbot et al. 2005). ``CANDIDATES`` emitter samples per shadow ray, stratified as above, form
+  a pool without shadow rays; the shadow rays' samples y are drawn from it by systematic
+  resampling in proportion to p̂/p = mean(f·L_e)/p (the BSDF with its cosine times the emitted
+  radiance, over the emitter pdf p), each weighted by W = (1/m Σ p̂/p) / p̂(y). For any fixed
+  target the estimate of ∫ f·L_e·T·w is unbiased wherever p̂ > 0 covers f·L_e (only the selection's
+  marginal matters, so stratified candidates are fine), so the selection stays detached in the
+  derivative modes. The candidates beyond the medium vertices' n are computed in a branch that
+  other lanes skip. With a delta emitter in the scene the surface vertices take plain samples.
+* A shadow ray is traced only where f·L_e != 0 (an emitter sample below a surface's horizon
+  scores 0 without it).
+
+In the derivative modes the phase value and the transmittance are re-evaluated attached and
+back-propagated with δL (path replay).
 """
 import drjit as dr
 import mitsuba as mi
@@ -14,6 +30,7 @@ from mitsuba.ad.integrators.common import mis_weight
 from .mc_tracking import transmittance
 
 GOLDEN = 0.6180339887498949
+CANDIDATES = 2          # RIS candidates per surface shadow ray
 
 
 def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, sc, nee_surf, first, n, mode):
@@ -24,18 +41,56 @@ def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, 
     has_media = len(M.lanes) > 0
     bsdf_ctx = mi.BSDFContext()
     phase_ctx = mi.PhaseFunctionContext(sampler)
-    n_nee = dr.select(first, float(n), 1.0)
     ref = dr.zeros(mi.Interaction3f)
     ref.p = dr.select(nee_surf, si.p, mei.p)
     ref.n = dr.select(nee_surf, si.n, mi.Normal3f(0.0))
     ref.time, ref.wavelengths = si.time, si.wavelengths
+    m = 1 if any(mi.has_flag(e.flags(), mi.EmitterFlags.Delta) for e in scene.emitters()) else CANDIDATES
+    P = n * m                                                      # pool size at a first surface vertex
+    n_nee = dr.select(first, float(n), 1.0)                          # the MIS weights' sample count
+    n_pool = dr.select(nee_surf, dr.select(first, float(P), float(m)), n_nee)          # candidates
     u_nee = sampler.next_2d(sc | nee_surf)
+
+    def candidate(i, act):
+        shift = mi.Point2f(i / n_pool, (i * GOLDEN) % 1.0)
+        ds_i, em_i = scene.sample_emitter_direction(ref, u_nee + shift - dr.floor(u_nee + shift), False, act)
+        f_i, pdf_i = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(ds_i.d), nee_surf & act)
+        w_i = dr.select(act, 1.0, 0.0)                               # p̂/p: 1 at medium vertices
+        if m > 1:
+            w_i = dr.select(nee_surf, dr.select(act & (ds_i.pdf != 0), dr.mean(dr.abs(f_i * em_i)), 0.0), w_i)
+        return ds_i, em_i, f_i, pdf_i, w_i
+
+    with dr.suspend_grad():
+        pool = [candidate(i, (sc | nee_surf) & (i < n_pool)) for i in range(n)]
+        if P > n:   # the surface vertices' further candidates, in a branch that other lanes skip
+            zero = (dr.zeros(mi.DirectionSample3f), mi.Spectrum(0.0), mi.Spectrum(0.0), mi.Float(0.0), mi.Float(0.0))
+            pool += list(dr.if_stmt(
+                args=(), cond=nee_surf & (n_pool > n),
+                true_fn=lambda: tuple(candidate(i, nee_surf & (i < n_pool)) for i in range(n, P)),
+                false_fn=lambda: tuple(zero for _ in range(n, P))))
+        w_sum = mi.Float(0.0)
+        for c in pool:
+            w_sum += c[4]
+        u_sel = sampler.next_1d(sc | nee_surf) if m > 1 else None
     for k in range(n):
         nee = (sc | nee_surf) & (first | (k == 0))
-        shift = mi.Point2f(k / n, (k * GOLDEN) % 1.0)
         with dr.suspend_grad():
-            ds, em_w = scene.sample_emitter_direction(ref, u_nee + shift - dr.floor(u_nee + shift), False, nee)
-        nee &= ds.pdf != 0
+            if m == 1:
+                ds, em_w, f_s, pdf_s, _ = pool[k]
+            else:
+                # systematic resampling: slot k of n takes the candidate whose share of w_sum
+                # holds t (medium vertices: candidate k, W = 1)
+                t = (u_sel + k) / n_nee * w_sum
+                ds, em_w, f_s, pdf_s, w_sel = pool[0]
+                c = mi.Float(0.0)
+                for i in range(1, P):
+                    c += pool[i - 1][4]
+                    take = (pool[i][4] > 0) & (c <= t)
+                    ds, em_w = dr.select(take, pool[i][0], ds), dr.select(take, pool[i][1], em_w)
+                    f_s, pdf_s, w_sel = dr.select(take, pool[i][2], f_s), dr.select(take, pool[i][3], pdf_s), \
+                        dr.select(take, pool[i][4], w_sel)
+                em_w = em_w * dr.select(w_sel > 0, w_sum / (n_pool * w_sel), 0.0)
+        nee &= (ds.pdf != 0) & ~(nee_surf & dr.all(f_s * em_w == 0))
         shadow_o = ref.spawn_ray(ds.d).o
         shadow_med = med
         if has_media:
@@ -43,8 +98,6 @@ def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, 
         shadow_dist = ds.dist * (1 - mi.math.ShadowEpsilon)
         nee_sampler = sampler if is_primal else sampler.clone()
         T = transmittance(M, scene, sampler, shadow_o, ds.d, shadow_dist, shadow_med, nee, dr.ADMode.Primal)
-        with dr.suspend_grad():
-            f_s, pdf_s = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(ds.d), nee_surf & nee)
         with dr.resume_grad(when=not is_primal):
             f, pdf = f_s, pdf_s
             if has_media:

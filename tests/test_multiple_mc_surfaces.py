@@ -162,3 +162,62 @@ def test_homogeneous_absorbing_sphere_closed_form(sigma_t):
         p = ref[sl].mean(axis=(0, 1))
         z = (img[sl].mean(axis=(0, 1)) - p) / np.sqrt(np.maximum(p * (1 - p), 1e-6) / n)
         assert np.all(np.abs(z) < Z_CRIT), (z, p)
+
+
+def _env_bitmap():
+    """A 32x16 RGB environment: a dim sky gradient, a dimmer ground and one bright patch."""
+    theta = (np.arange(16) + 0.5) / 16
+    env = np.zeros((16, 32, 3), np.float32)
+    env[...] = (0.2 + 0.8 * (theta < 0.5))[:, None, None] * np.array([0.6, 0.8, 1.0], np.float32)
+    env[3:5, 20:23] = [40.0, 30.0, 20.0]
+    return mi.Bitmap(env)
+
+
+def test_resampled_emitter_samples_diffuse_plane_closed_form():
+    """A diffuse plane (reflectance 0.5) filling the view under a constant sky of RGB radiance L:
+    every pixel's expectation is 0.5·L (the plane sees the whole upper hemisphere, nothing else).
+    The sky's samples are uniform on the sphere, so the resampled (RIS) surface emitter samples are
+    on, with the MIS weights against BSDF sampling; a wrong RIS weight or selection changes the mean.
+    z-tests of the image mean and of one tile per channel at Z_CRIT (standard errors from the
+    per-pixel variances over 4 independent renders)."""
+    L = np.array([1.0, 0.5, 0.25])
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 30,
+                   "to_world": mi.ScalarTransform4f().look_at([0, 0, 3], [0, 0, 0], [0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}}},
+        "sky": {"type": "constant", "radiance": {"type": "rgb", "value": L.tolist()}},
+        "plane": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(4),
+                  "bsdf": {"type": "diffuse", "reflectance": 0.5}}})
+    imgs = mc_batches(scene, mi.load_dict({"type": "dvr_multiple_mc"}), 32, 4, 40)
+    ref = 0.5 * L
+    for sl in (np.s_[:, :], np.s_[4:12, 4:12]):
+        a = imgs[:, sl[0], sl[1]]                                  # [K, h, w, 3], pixels independent
+        se = np.sqrt(a.var(0, ddof=1).mean(axis=(0, 1)) / (len(a) * a.shape[1] * a.shape[2]))
+        z = (a.mean(axis=(0, 1, 2)) - ref) / se
+        assert np.all(np.abs(z) < Z_CRIT), (z, a.mean(axis=(0, 1, 2)), ref)
+
+
+def test_resampled_emitter_samples_envmap_occluded_vs_volpath():
+    """Mitsuba's hetero_spectral_sigmat_no_scattering in small: an envmap with one bright patch lights
+    a diffuse floor and a diffuse sphere inside a null cube of absorbing RGB grid medium (the sphere
+    shadows the floor, the cube attenuates). The surface emitter samples are resampled (RIS) from
+    several envmap candidates at every surface vertex: same image as volpath (z-tests of the image and
+    of 12x12 tiles per channel at Z_CRIT)."""
+    rng = np.random.default_rng(5)
+    med = hetero_medium(rng.uniform(0.2, 1.5, (4, 4, 4, 3)), albedo=0.0)
+    med["sigma_t"]["to_world"] = mi.ScalarTransform4f().translate([-0.8, -0.8, -0.8]).scale(1.6)
+    T = mi.ScalarTransform4f()
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 45, "to_world": T.look_at([0.5, -4.0, 1.6], [0, 0, 0.2], [0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}}},
+        "env": {"type": "envmap", "bitmap": _env_bitmap(), "to_world": T.rotate([1, 0, 0], 90)},
+        "floor": {"type": "rectangle", "to_world": T.translate([0, 0, -0.81]).scale(3),
+                  "bsdf": {"type": "diffuse", "reflectance": 0.6}},
+        "ball": {"type": "sphere", "radius": 0.5, "bsdf": {"type": "diffuse", "reflectance": 0.7}},
+        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": med, "to_world": T.scale(0.8)}})
+    ours = mc_batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 4}), 32, 4, 60)
+    ref = mc_batches(scene, mi.load_dict({"type": "volpath", "max_depth": 4}), 32, 4, 70)
+    assert ours.mean() > 0.05
+    assert np.abs(z_tests(ours, ref, tile=12)).max() < Z_CRIT
