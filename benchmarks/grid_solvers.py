@@ -164,8 +164,10 @@ def equal_error(name, size, spp_ref, spp, log):
     with it (MC's times are warm too); again_wall_s: that second integrator's whole first render
     (resampling, the supersampled first-collision walks, solve, moments, render; compiled). The solve's
     tol 3e-3 with stop 'max' (default 1e-4, elementwise) is matched to the grid's own error: against a
-    tol-1e-6 GMRES solve the gather's moments are off by 0.35% (cube, 8 sweeps) and 0.21% (smoke, 23
-    sweeps) in relative L2 (``solvers/ordinates.py``), where the images' errors are ~1.6% and ~2.6%."""
+    tol-1e-6 GMRES solve the gather's moments are off by 0.35% (cube, source iteration, 8 sweeps) in
+    relative L2 (``solvers/ordinates.py``); on the smoke (probe rho 0.67 > 0.6: DSA-preconditioned
+    GMRES, 12 sweeps + matvecs) the collided radiance by 0.05% and the in-scattered source S by 0.23%
+    (source iteration, 23 sweeps, before DSA: 0.18% and 1.1%), where the images' errors are ~1.6% and ~2.6%."""
     import mitsuba as mi
     scene = cube_scene(size, 1.5, {"type": "hg", "g": 0.5}) if name == "cube" else smoke_scene(size)
     log("scene %s" % name)

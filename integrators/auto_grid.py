@@ -36,15 +36,20 @@ iterations = ln(SOLVE_TOL) / ln(rho), rho = a_max · tau_c / (1 + tau_c): source
 contraction, the albedo times the chance a scattered photon collides again inside the medium
 (Wigner's rational escape probability 1/(1 + tau_c), tau_c the extinction-weighted mean extinction
 times the box's mean chord 4V/S; no constant fitted): predicted / measured sweeps: cube 21.7 / 25,
-neghip 20.6-21.6 / 15-24, smoke 76-79 / 71-80 (was ln(1e-4)/ln(a_max): 87, 41, 87);
+neghip 20.6-21.6 / 15-24, smoke 76-79 / 71-80 (was ln(1e-4)/ln(a_max): 87, 41, 87), those counts
+before DSA.  Since S_N's 'auto' hands over to DSA-preconditioned GMRES above a probe rho of 0.6
+(``solvers/ordinates.py``; source iteration at rho 0.6 takes 18 sweeps to 1e-4) the count is capped
+at DSA_SWEEPS = 20: measured on the equal-error benchmark's 32³ smoke (S8, tol 1e-4, elementwise) 20
+sweeps + matvecs, 78 without DSA; its HG cube (probe rho 0.54) keeps source iteration, 16 (a707a9b +
+the 2-norm stop, one process at load ~8; the bench scenes' solves were not rerun);
 gather = GATHER_FACTOR times ``dvr_single_scatter``'s time at the spp its noise needs
 (grid_gather.json at 27e02f2: warm wall 1.02-1.06 x for S4 / S8 at equal spp, stochastic gather).
 
 **Where it fails.** Four measured scenes ground it (one homogeneous cube, one smoke, one slab):
 other structure (thin sheets, hard shadows cast inside the medium) can make r larger than
 predicted; the escape estimate treats the medium as one convex body (a medium of separate clumps
-leaks more, and converges in fewer sweeps, than its box's chord says); GMRES (method auto,
-above rho 0.9) is costed as source iteration; fixed costs besides the sweeps are not modelled
+leaks more, and converges in fewer sweeps, than its box's chord says); DSA-GMRES (method auto,
+above probe rho 0.6) is costed as DSA_SWEEPS whatever the medium; fixed costs besides the sweeps are not modelled
 (ct_emission, albedo 0, which dvr_auto's exact screen takes before any solve: 5 sweeps at 32
 voxels cost 4.8-5.0 s compiled, the sky's transmittance walks and the resampling); the timings are of this 2-core machine at load
 3-8, and a different CPU (or a GPU for JAX) moves every cost constant.
@@ -61,6 +66,7 @@ C_SWEEP = 6.5e-8
 SOLVE_OVERHEAD = 3.0
 GATHER_FACTOR = 1.06
 SOLVE_TOL = 1e-4
+DSA_SWEEPS = 20
 RESOLUTIONS = (16, 32)
 CANDIDATES = tuple(("dvr_discrete_ordinates", {"order": n, "resolution": r}) for n in (4, 8) for r in RESOLUTIONS)
 
@@ -105,10 +111,11 @@ def predict(e_ss, structure, g, order):
 
 
 def iterations(structure):
-    """Source iterations to SOLVE_TOL: ln(tol) / ln(rho), rho = a_max·tau_c/(1 + tau_c) (module docstring)."""
+    """Sweeps to SOLVE_TOL: source iteration's ln(tol) / ln(rho), rho = a_max·tau_c/(1 + tau_c), at most
+    DSA_SWEEPS (the DSA-preconditioned GMRES that method 'auto' hands over to; module docstring)."""
     a_max, tau_chord = structure[4], structure[5]
     rho = a_max * tau_chord / (1 + tau_chord)
-    return math.log(SOLVE_TOL) / math.log(min(max(rho, 1e-3), 0.999))
+    return min(math.log(SOLVE_TOL) / math.log(min(max(rho, 1e-3), 0.999)), DSA_SWEEPS)
 
 
 def solve_seconds(structure, order):

@@ -217,10 +217,13 @@ def _newton_krylov(dims, args, restart, max_sweeps, psi, tol, spacing=None):
     stop when max|T(psi) - psi| <= tol·max|T(psi)|.  Returns (psi, sweeps incl. matvecs, ok).
 
     With the grid's ``spacing``, T is the diffusion-accelerated T_dsa (``_transport``; args end with
-    ``dsa.operator``'s fields): GMRES on (I + C)(I - T') (left-preconditioned by DSA) to a relative
-    2-norm residual tol, and each Newton step ends with one plain sweep of its result, which removes
-    the negative radiance GMRES leaves in near-empty cells (there T_dsa(psi) - psi stayed at ~2% of
-    max psi where the swept result was converged to 2e-4; ``solve_ordinates``' docstring)."""
+    ``dsa.operator``'s fields): GMRES on (I + C)(I - T') (left-preconditioned by DSA), and the stop
+    is ||T_dsa(psi) - psi||_2 <= tol·||T_dsa(psi)||_2, GMRES's own target.  The max-norm test took
+    each further Newton step (1 sweep + 1 matvec + 1 sweep) for a 0.65x smaller residual on the 32³
+    smoke (S8, tol 3e-3: 4 + 1 + 1 + 1 matvecs, 18 iterations in all, for a max residual that
+    started at 0.006 with the 2-norm's at 6e-4).  Each Newton step ends with one plain sweep of its
+    result, which removes the negative radiance GMRES leaves in near-empty cells (there T(psi) - psi
+    was ~2% of max psi where the swept result was converged to 2e-4)."""
     def T(p):
         return _transport(dims, spacing)(p, args)
 
@@ -228,8 +231,11 @@ def _newton_krylov(dims, args, restart, max_sweeps, psi, tol, spacing=None):
         p, sweeps, _ = st
         fx, lin = jax.linearize(T, p)
         r = fx - p
-        ok = jnp.max(jnp.abs(r)) <= tol * jnp.max(jnp.abs(fx))
-        target = tol * jnp.linalg.norm(fx) if spacing is not None else 0.5 * tol * jnp.max(jnp.abs(fx))
+        if spacing is None:
+            ok, target = jnp.max(jnp.abs(r)) <= tol * jnp.max(jnp.abs(fx)), 0.5 * tol * jnp.max(jnp.abs(fx))
+        else:
+            target = tol * jnp.linalg.norm(fx)
+            ok = jnp.linalg.norm(r) <= target
         d, mv, _ = krylov.gmres(lambda v: v - lin(v), r, target, restart,
                                 jnp.where(ok, 0, max_sweeps - sweeps - 1 - (spacing is not None)))
         if spacing is None:
