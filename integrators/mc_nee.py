@@ -25,12 +25,39 @@ back-propagated with δL (path replay).
 """
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 from mitsuba.ad.integrators.common import mis_weight
 
 from .mc_tracking import transmittance
 
 GOLDEN = 0.6180339887498949
 CANDIDATES = 2          # RIS candidates per surface shadow ray
+_SCATTERS = {}          # id(Media) -> (Media, whether some medium may scatter)
+
+
+def _leaf_values(v):
+    if isinstance(v, mi.TensorXf):
+        return np.array(v.array)
+    if dr.is_array_v(v) and dr.depth_v(v) > 1:
+        return np.concatenate([_leaf_values(c) for c in v])
+    return np.atleast_1d(np.array(v))
+
+
+def scatters(M):
+    """False only where every medium's albedo parameters are all 0 (no medium vertex can occur).
+    Read inside the path loop, so only evaluated parameters can be read: an unevaluated one
+    (a parameter update not rendered yet) counts as scattering."""
+    hit = _SCATTERS.get(id(M))
+    if hit is None or hit[0] is not M:
+        try:
+            leaves = [[v for k, v in mi.traverse(m).items() if "albedo" in k] for m in M.lanes.media]
+            any_scatter = any(not vs or any(np.any(_leaf_values(v) != 0) for v in vs) for vs in leaves)
+        except RuntimeError:
+            any_scatter = True
+        hit = (M, any_scatter)
+        _SCATTERS.clear()
+        _SCATTERS[id(M)] = hit
+    return hit[1]
 
 
 def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, sc, nee_surf, first, n, mode):
@@ -46,9 +73,11 @@ def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, 
     ref.n = dr.select(nee_surf, si.n, mi.Normal3f(0.0))
     ref.time, ref.wavelengths = si.time, si.wavelengths
     m = 1 if any(mi.has_flag(e.flags(), mi.EmitterFlags.Delta) for e in scene.emitters()) else CANDIDATES
-    P = n * m                                                      # pool size at a first surface vertex
-    n_nee = dr.select(first, float(n), 1.0)                          # the MIS weights' sample count
-    n_pool = dr.select(nee_surf, dr.select(first, float(P), float(m)), n_nee)          # candidates
+    n_s = 2 * n if has_media and not scatters(M) else n           # shadow rays at a first surface vertex
+    P = n_s * m                                                    # pool size there
+    n_nee = dr.select(first, float(n), 1.0)                        # the MIS weights' sample count
+    n_slots = dr.select(nee_surf, dr.select(first, float(n_s), 1.0), n_nee)             # shadow rays
+    n_pool = dr.select(nee_surf, dr.select(first, float(P), float(m)), n_nee)            # candidates
     u_nee = sampler.next_2d(sc | nee_surf)
 
     def candidate(i, act):
@@ -72,15 +101,15 @@ def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, 
         for c in pool:
             w_sum += c[4]
         u_sel = sampler.next_1d(sc | nee_surf) if m > 1 else None
-    for k in range(n):
-        nee = (sc | nee_surf) & (first | (k == 0))
+    for k in range(n_s):
+        nee = (sc | nee_surf) & (k < n_slots)
         with dr.suspend_grad():
             if m == 1:
                 ds, em_w, f_s, pdf_s, _ = pool[k]
             else:
                 # systematic resampling: slot k of n takes the candidate whose share of w_sum
                 # holds t (medium vertices: candidate k, W = 1)
-                t = (u_sel + k) / n_nee * w_sum
+                t = (u_sel + k) / n_slots * w_sum
                 ds, em_w, f_s, pdf_s, w_sel = pool[0]
                 c = mi.Float(0.0)
                 for i in range(1, P):
@@ -104,7 +133,7 @@ def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, 
                 f_p, pdf_p = phase.eval_pdf(phase_ctx, mei, ds.d, sc & nee)
                 f = dr.select(nee_surf, f_s, f_p)
                 pdf = dr.select(nee_surf, pdf_s, pdf_p)
-            w_nee = mis_weight(n_nee * ds.pdf, dr.select(ds.delta, 0.0, pdf)) / n_nee
+            w_nee = mis_weight(n_nee * ds.pdf, dr.select(ds.delta, 0.0, pdf)) / n_slots
             contrib = beta * f * em_w * T * w_nee
             L[nee] = L + dr.detach(contrib if is_primal else -contrib)
             if not is_primal:
