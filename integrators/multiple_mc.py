@@ -48,7 +48,9 @@ class MultipleMCIntegrator(RBIntegrator):
        - |int|
        - Emitter samples at the path's first real vertex, stratified (one random shift of
          the points (k/n, k·0.618 mod 1)) and averaged, with MIS weights for n samples;
-         0: 2 where every medium boundary is a pure null surface, else 1 (Default: 0)
+         0: 2 where every medium boundary is a pure null surface, else 1. At surface
+         vertices each is resampled from 2 emitter candidates (``integrators.mc_nee``),
+         and a first surface vertex draws 2n where no medium scatters (Default: 0)
 
     Estimates I(X, w) of eq15 in any Mitsuba scene volpath renders: every BSDF through
     ``mi.BSDF`` (textured, plastic, rough, two-sided, null, smooth and rough dielectric
