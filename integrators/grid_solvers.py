@@ -286,7 +286,9 @@ class GridSolverIntegrator(SingleScatter):
             dr.set_grad(graph, dr.grad(self.radiance))
             dr.clear_grad(self.radiance)
             dr.enqueue(dr.ADMode.Backward, graph)
-            dr.traverse(dr.ADMode.Backward)
+            # the edges stay: they include the medium's own parameters -> lookups, which the cached
+            # march reads again in the next render_backward (ClearEdges left it a zero gradient)
+            dr.traverse(dr.ADMode.Backward, dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
 
     def forward_tangents(self, scene):
         graph = self._attach(scene)
