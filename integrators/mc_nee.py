@@ -17,6 +17,9 @@ BSDF sampling are) and W the resampling weight (1 at medium vertices).
   marginal matters, so stratified candidates are fine), so the selection stays detached in the
   derivative modes. The candidates beyond the medium vertices' n are computed in a branch that
   other lanes skip. With a delta emitter in the scene the surface vertices take plain samples.
+  Where no medium of the scene scatters (``Media.scatters``: every albedo parameter 0), the first
+  surface vertex draws 2n shadow rays from a pool of 2n·``CANDIDATES`` (its direct light is then
+  all of the image's variance; where a medium scatters, four shadow rays lost 1-14%).
 * A shadow ray is traced only where f·L_e != 0 (an emitter sample below a surface's horizon
   scores 0 without it).
 
@@ -25,45 +28,18 @@ back-propagated with δL (path replay).
 """
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 from mitsuba.ad.integrators.common import mis_weight
 
 from .mc_tracking import transmittance
 
 GOLDEN = 0.6180339887498949
 CANDIDATES = 2          # RIS candidates per surface shadow ray
-_SCATTERS = {}          # id(Media) -> (Media, whether some medium may scatter)
-
-
-def _leaf_values(v):
-    if isinstance(v, mi.TensorXf):
-        return np.array(v.array)
-    if dr.is_array_v(v) and dr.depth_v(v) > 1:
-        return np.concatenate([_leaf_values(c) for c in v])
-    return np.atleast_1d(np.array(v))
-
-
-def scatters(M):
-    """False only where every medium's albedo parameters are all 0 (no medium vertex can occur).
-    Read inside the path loop, so only evaluated parameters can be read: an unevaluated one
-    (a parameter update not rendered yet) counts as scattering."""
-    hit = _SCATTERS.get(id(M))
-    if hit is None or hit[0] is not M:
-        try:
-            leaves = [[v for k, v in mi.traverse(m).items() if "albedo" in k] for m in M.lanes.media]
-            any_scatter = any(not vs or any(np.any(_leaf_values(v) != 0) for v in vs) for vs in leaves)
-        except RuntimeError:
-            any_scatter = True
-        hit = (M, any_scatter)
-        _SCATTERS.clear()
-        _SCATTERS[id(M)] = hit
-    return hit[1]
 
 
 def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, sc, nee_surf, first, n, mode):
     """Adds the emitter samples of the medium vertices ``sc`` (at mei.p, phase ``phase``) and of the
     surface vertices ``nee_surf`` (at si, BSDF ``bsdf``) to L: ``n`` samples where ``first`` (the
-    path's first real vertex), one elsewhere. Returns L."""
+    path's first real vertex; 2n at a surface where no medium scatters), one elsewhere. Returns L."""
     is_primal = mode == dr.ADMode.Primal
     has_media = len(M.lanes) > 0
     bsdf_ctx = mi.BSDFContext()
@@ -73,7 +49,7 @@ def emitter_samples(M, scene, sampler, si, mei, bsdf, phase, med, beta, L, δL, 
     ref.n = dr.select(nee_surf, si.n, mi.Normal3f(0.0))
     ref.time, ref.wavelengths = si.time, si.wavelengths
     m = 1 if any(mi.has_flag(e.flags(), mi.EmitterFlags.Delta) for e in scene.emitters()) else CANDIDATES
-    n_s = 2 * n if has_media and not scatters(M) else n           # shadow rays at a first surface vertex
+    n_s = 2 * n if has_media and not M.scatters else n           # shadow rays at a first surface vertex
     P = n_s * m                                                    # pool size there
     n_nee = dr.select(first, float(n), 1.0)                        # the MIS weights' sample count
     n_slots = dr.select(nee_surf, dr.select(first, float(n_s), 1.0), n_nee)             # shadow rays

@@ -27,6 +27,7 @@ prbvolpath's scheme): ``free_flight`` through ``L``, ``transmittance`` through
 """
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from .majorant import MajorantTables, medium_grid, dda_clip, dda_start, dda_majorant, dda_advance
 from .media import MediumLanes, scene_media
@@ -35,9 +36,10 @@ SHADOW_RESIDUAL = 2.0   # shadow rays' tentative-collision rate, in units of the
 
 
 class Media:
-    """The media of a scene: the lane table and the majorant tables (``majorant_margin`` of slack
+    """The media of a scene: the lane table, the majorant tables (``majorant_margin`` of slack
     on every cell keeps null collisions possible where the majorant is tight, which extinction
-    gradients need)."""
+    gradients need) and ``scatters``: False only where every medium's albedo parameters are all 0
+    (no medium vertex can occur; a medium without a readable albedo parameter counts as scattering)."""
 
     def __init__(self, scene, cells, margin):
         self.lanes = MediumLanes(scene_media(scene))
@@ -57,10 +59,25 @@ class Media:
             entries.append((bbox, res, grid * (1 + margin), low, homogeneous,
                             homogeneous and float(low.min()) < float(grid.max())))
         self.tables = MajorantTables(entries)
+        self.scatters = any(_may_scatter(m) for m in self.lanes.media)
 
     def phase(self, med):
         """Each lane's phase function (``PhaseFunctionPtr``)."""
         return self.lanes.ptr(med).phase_function()
+
+
+def _may_scatter(medium):
+    """Whether some albedo parameter of ``medium`` is nonzero (or it has none)."""
+    values = [v for k, v in mi.traverse(medium).items() if "albedo" in k]
+    return not values or any(np.any(_leaf_values(v) != 0) for v in values)
+
+
+def _leaf_values(v):
+    if isinstance(v, mi.TensorXf):
+        return np.array(v.array)
+    if dr.is_array_v(v) and dr.depth_v(v) > 1:
+        return np.concatenate([_leaf_values(c) for c in v])
+    return np.atleast_1d(np.array(v))
 
 
 def medium_interaction(p, d, t):
