@@ -81,9 +81,13 @@ class MultipleMCIntegrator(RBIntegrator):
       emitter sample (``nee_samples`` at the first real vertex, where most of the image's
       variance is: with 2, stratified, the per-sample variance of Mitsuba's scenes with null
       medium boundaries drops by 19-49% for 18-28% more time; behind thin, smooth or rough
-      dielectric boundaries it dropped by 0-10% and did not pay); its shadow ray crosses null surfaces and media with residual ratio
-      tracking (exact in homogeneous media); combined with phase or BSDF sampling by MIS
-      (power heuristic), emitter hits weighted accordingly (full weight after a delta lobe);
+      dielectric boundaries it dropped by 0-10% and did not pay); at surface vertices each
+      shadow ray's sample is resampled from emitter candidates by the BSDF times the emitted
+      radiance (RIS, ``integrators.mc_nee``; no shadow ray where that product is 0); its
+      shadow ray crosses null surfaces and media with residual ratio tracking (exact in
+      homogeneous media, per-channel controls in RGB grids); combined with phase or BSDF
+      sampling by MIS (power heuristic), emitter hits weighted accordingly (full weight after
+      a delta lobe);
     * **Russian roulette** on max(beta)·eta² after ``rr_depth`` vertices.
 
     Gradients (``mi.render`` backward) follow prbvolpath's path replay with detached
