@@ -433,7 +433,13 @@ class DiscreteOrdinates(GridSolverIntegrator):
          LQn -1.64%; only about z, the grid's z axis, so for a slab whose normal is z) (Default: ``lqn``)
      * - method
        - |string|
-       - ``auto``, ``source_iteration`` or ``gmres`` (Default: ``auto``)
+       - ``auto`` (source iteration while its measured contraction rho < 0.6, else GMRES; 0.9 with
+         ``accelerate`` = ``none``), ``source_iteration`` or ``gmres`` (Default: ``auto``)
+     * - accelerate
+       - |string|
+       - GMRES's preconditioner: ``dsa`` (diffusion synthetic acceleration, a P1 correction of the
+         scalar flux after each sweep: the 32³ smoke's S8 solve in 12 sweeps and matvecs instead of
+         23; its ``tol`` is then GMRES's relative 2-norm residual) or ``none`` (Default: ``dsa``)
      * - stop
        - |string|
        - Source iteration's convergence test: ``elementwise`` (the change below ``tol`` relative
@@ -453,6 +459,8 @@ moments up to l = N/2 reach the gather. Ray effects at low order in thin media (
         super().__init__(props)
         self.settings["stop"] = read_choice(props, self.name, "stop", "elementwise", ("elementwise", "max"))
         self.settings["quadrature"] = read_choice(props, self.name, "directions", "lqn", ("lqn", "product"))
+        accelerate = read_choice(props, self.name, "accelerate", "dsa", ("dsa", "none"))
+        self.settings["accelerate"] = None if accelerate == "none" else accelerate
 
     def angular(self):
         # LQn integrates Y_lm·Y_l'm' up to l = N/2 exactly for N <= 8, to 4e-3 at N = 12, 16; the product
