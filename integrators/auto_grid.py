@@ -43,7 +43,7 @@ at DSA_SWEEPS = 20: measured on the equal-error benchmark's 32³ smoke (S8, tol 
 sweeps + matvecs, 78 without DSA; its HG cube (probe rho 0.54) keeps source iteration, 16 (a707a9b +
 the 2-norm stop, one process at load ~8; the bench scenes' solves were not rerun);
 gather = GATHER_FACTOR times ``dvr_single_scatter``'s time at the spp its noise needs
-(grid_gather.json at 27e02f2: warm wall 1.02-1.06 x for S4 / S8 at equal spp, stochastic gather).
+(grid_gather.json at ee3ac27: warm wall 1.00-1.05 x for S4 / S8 at equal spp, view-baked gather).
 
 **Where it fails.** Four measured scenes ground it (one homogeneous cube, one smoke, one slab):
 other structure (thin sheets, hard shadows cast inside the medium) can make r larger than
@@ -64,7 +64,7 @@ K_STRUCTURE = 0.264
 A_ANISO = 0.53
 C_SWEEP = 6.5e-8
 SOLVE_OVERHEAD = 3.0
-GATHER_FACTOR = 1.06
+GATHER_FACTOR = 1.05
 SOLVE_TOL = 1e-4
 DSA_SWEEPS = 20
 RESOLUTIONS = (16, 32)
