@@ -18,7 +18,9 @@ count (``pixels_by_shape``) and each integrator's share of the image's summed pe
 (``variance_share_by_shape``), so that the noise in the pixels that see the medium and in those that
 do not can be compared side by side.
 
-The scenes written for volpathmis (RGB extinction) also get volpathmis as a second baseline.
+The scenes written for volpathmis (RGB extinction) also get volpathmis as a second baseline
+(``ratio_vs_volpathmis``, ``ratio_time_matched_vs_volpathmis``); the chart shows each scene's
+time-matched ratio against the integrator it is written for.
 Every scene runs in its own subprocess (the JIT hang of Mitsuba #1533).
 
 Run:  .venv/bin/python -m benchmarks.mitsuba_scenes [--budget 1.5] [--seeds 4] [--res 48] [NAMES...]
@@ -108,6 +110,18 @@ def _run_one(name, args):
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def ratios(r):
+    """A scene row's ratios against volpath (and volpathmis where it ran): noise RMSE ours / theirs at
+    the measured times, and that ratio times sqrt(t_ours / t_theirs) (``_time_matched``)."""
+    o = r["integrators"][OURS]
+    for base, suffix in (("volpath", ""), ("volpathmis", "_vs_volpathmis")):
+        if base in r["integrators"]:
+            b = r["integrators"][base]
+            raw = o["noise_rmse"] / b["noise_rmse"]
+            r["ratio_vs_" + base] = raw
+            r["ratio_time_matched" + suffix] = raw * np.sqrt(o["time_s"] / b["time_s"])
+
+
 def chart(rows, path):
     import matplotlib
     matplotlib.use("Agg")
@@ -116,12 +130,13 @@ def chart(rows, path):
     ok = [r for r in rows if "ratio_vs_volpath" in r]
     fig, ax = plt.subplots(figsize=(9, 4.2))
     x = np.arange(len(ok))
-    ax.bar(x, [r["ratio_vs_volpath"] for r in ok], color=["tab:orange" if r["scene"].startswith("hetero")
-                                                           else "tab:blue" for r in ok])
+    # each scene against the integrator it is written for (volpathmis for the RGB-extinction ones)
+    ax.bar(x, [r.get("ratio_time_matched_vs_volpathmis", r["ratio_time_matched"]) for r in ok],
+           color=["tab:orange" if r["scene"].startswith("hetero") else "tab:blue" for r in ok])
     ax.axhline(1.0, color="k", lw=0.8)
     ax.axhline(0.5, color="k", lw=0.8, ls=":")
     ax.set_xticks(x, [r["scene"] for r in ok], rotation=40, ha="right", fontsize=8)
-    ax.set_ylabel("equal-time noise RMSE, ours / volpath")
+    ax.set_ylabel("equal-time noise RMSE, ours / volpath(mis), time-matched")
     ax.set_yscale("log")
     ax.set_title("dvr_multiple_mc vs volpath on Mitsuba's media scenes (orange: heterogeneous)")
     fig.tight_layout()
@@ -148,14 +163,13 @@ def main(argv=None):
     for name in args.names or suite.scene_names():
         r = _run_one(name, args)
         if "error" not in r:
+            ratios(r)
             o, v = r["integrators"][OURS], r["integrators"]["volpath"]
-            r["ratio_vs_volpath"] = o["noise_rmse"] / v["noise_rmse"]
-            r["ratio_time_matched"] = r["ratio_vs_volpath"] * np.sqrt(o["time_s"] / v["time_s"])
-            if "volpathmis" in r["integrators"]:
-                r["ratio_vs_volpathmis"] = o["noise_rmse"] / r["integrators"]["volpathmis"]["noise_rmse"]
             print("%-38s %6d %6d %8.2f %8.2f %9.5f %9.5f %7.3f %7.3f%s" % (
                 name, o["spp"], v["spp"], o["time_s"], v["time_s"], o["noise_rmse"], v["noise_rmse"],
-                r["ratio_vs_volpath"], r["ratio_time_matched"], "  (vs volpathmis %.3f)" % r["ratio_vs_volpathmis"]
+                r["ratio_vs_volpath"], r["ratio_time_matched"],
+                "  (vs volpathmis %.3f, time-matched %.3f)" % (r["ratio_vs_volpathmis"],
+                                                               r["ratio_time_matched_vs_volpathmis"])
                 if "ratio_vs_volpathmis" in r else ""), flush=True)
         else:
             print("%-38s ERROR %s" % (name, r["error"]), flush=True)
