@@ -95,3 +95,23 @@ def test_gradient_where_source_iteration_probes_its_contraction():
     scene = grad_scene({"type": "dvr_discrete_ordinates", "order": 2, "resolution": 2, "quadrature": "exact",
                         "tol": 1e-5}, medium, env=False)
     check_gradient(scene, KEY % "albedo", n_check=1, forward=False)
+
+
+def test_repeated_backward_renders_give_the_same_gradient():
+    """Two render_backward calls with the parameters unchanged (two views of one fit step, say) give the
+    same gradient (deterministic: same seed). Before, the final traversal through the solve cleared the
+    AD edges from the medium's parameters to its lookups, and the second call returned zero (P1 at 2³,
+    8x8, 1 spp: sum |grad| 5.07, then 0; dvr_single_scatter 1.40 twice)."""
+    scene = solver_scene("dvr_pn")       # the scene (and compiled ops) of test_gradients_through_the_solve
+    params = mi.traverse(scene)
+    key = KEY % "sigma_t"
+    weight = mi.TensorXf(np.random.default_rng(2).uniform(0, 1, (RES, RES, 3)).astype(np.float32))
+    dr.enable_grad(params[key])
+    params.update()
+    grads = []
+    for _ in range(2):
+        scene.integrator().render_backward(scene, params, weight, seed=3, spp=1)
+        grads.append(dr.grad(params[key]).numpy().ravel().copy())
+        dr.set_grad(params[key], 0)
+    assert np.abs(grads[0]).sum() > 0
+    assert np.allclose(grads[1], grads[0], rtol=1e-5, atol=1e-7), np.abs(grads[1] - grads[0]).max()

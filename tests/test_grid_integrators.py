@@ -244,7 +244,7 @@ def test_every_solver_parameter_in_the_table_is_read():
     values = dict(step_size=0.1, quadrature="linear", jitter=True, rr_threshold=0.01, max_steps=10, surfaces="black",
                   max_depth=2, rr_depth=3, shadows=False, shadow_mode="cache", cache_resolution=8, resolution="4 4 2",
                   max_cells=64, export="", tol=1e-3, max_iter=20, emitter_samples=4, gather="trilinear", stop="max",
-                  directions="product", view_baked=False)
+                  directions="product", view_baked=False, accelerate="none")
     orders = {"dvr_zonal": None, "dvr_discrete_ordinates": 2, "dvr_pn": 3}
     methods = {"dvr_zonal": "gmres", "dvr_discrete_ordinates": "source_iteration", "dvr_pn": None}
     for cls in (grid_solvers.Zonal, grid_solvers.DiscreteOrdinates, grid_solvers.SphericalHarmonics):
@@ -328,25 +328,3 @@ def test_view_baked_source_is_the_per_sample_one(sensor, baked, bound):
         assert (integ._gather.baked is not None) == (baked and view_baked), (sensor, view_baked)
     assert images[False].max() > 0
     assert rel_err(images[True], images[False]) <= bound, (sensor, rel_err(images[True], images[False]))
-
-
-def test_repeated_backward_renders_give_the_same_gradient():
-    """Two render_backward calls with the parameters unchanged (two views of one fit step, say) give the
-    same gradient (deterministic: same seed). Before, the final traversal through the solve cleared the
-    AD edges from the medium's parameters to its lookups, and the second call returned zero (P1 at 2³,
-    8x8, 1 spp: sum |grad| 5.07, then 0; dvr_single_scatter 1.40 twice)."""
-    import drjit as dr
-    from helpers import KEY, RES, grad_scene, random_medium
-    scene = grad_scene({"type": "dvr_pn", "resolution": 2, "quadrature": "exact"}, random_medium(scale=3.0), env=False)
-    params = mi.traverse(scene)
-    key = KEY % "sigma_t"
-    weight = mi.TensorXf(np.random.default_rng(2).uniform(0, 1, (RES, RES, 3)).astype(np.float32))
-    dr.enable_grad(params[key])
-    params.update()
-    grads = []
-    for _ in range(2):
-        scene.integrator().render_backward(scene, params, weight, seed=3, spp=1)
-        grads.append(dr.grad(params[key]).numpy().ravel().copy())
-        dr.set_grad(params[key], 0)
-    assert np.abs(grads[0]).sum() > 0
-    assert np.allclose(grads[1], grads[0], rtol=1e-5, atol=1e-7), np.abs(grads[1] - grads[0]).max()
