@@ -10,7 +10,7 @@ it is given. Replaying the very paths whose image I formed the residual I - T gi
 the render's variance (in a scattering medium it favours optically thin or thick volumes whose
 images are less noisy). Nimier-David et al. 2022 (sec. 3) decorrelate the two estimates; here
 the adjoint's seed is the primal's plus ``ADJOINT_SEED_OFFSET``, so the two are independent and
-the product is unbiased for dL/dtheta (``tests/test_mc_adjoint.py``).
+the product is unbiased for dL/dtheta (``tests/test_multiple_mc.py``, test_decorrelated_adjoint_is_unbiased_for_the_l2_loss).
 
 **Where it fails:** the gradient is noisier than the correlated one (the covariance term no
 longer cancels part of the noise); a loss that is not linear in each image's residual (L1) is
