@@ -103,15 +103,22 @@ class GridScatter:
             w = dr.normalize(mi.Point3f(value) - x) if kind == "origin" else dr.zeros(mi.Vector3f, len(t)) + value
             v = [dr.gather(mi.Float, self.radiance.array, t * self.stored + k) for k in range(self.stored)]
             ctx = Context(None, None, dr.ADMode.Primal, 1)
-            phases = {j: _terms.phase_value(ctx, self.medium, x, w, mi.Vector3f(wo), True)[0]
-                      for j, wo in self.directional}
-            phases.update({j: _terms.phase_value(ctx, self.medium, x, w, dr.normalize(mi.Point3f(position) - x),
-                                                 True)[0] for j, position in self.points})
-            s = self.source(v, dr.sh_eval(w, self.order), phases)
+            s = self.source(v, dr.sh_eval(w, self.order), self.peak_phases(ctx, self.medium, x, w, True))
             out = dr.zeros(mi.Float, len(t) * self.channels)
             for c, sc in enumerate(s):
                 dr.scatter(out, sc, t * self.channels + c)
             return mi.TensorXf(out, (nz, ny, nx, self.channels))
+
+    def peak_phases(self, ctx, medium, p, w, active, fixed=()):
+        """{j: p(ω, ω_j)} toward each forward-peak light j at p for propagation direction w (``fixed``:
+        the directional lights' values already evaluated once per segment)."""
+        phases = dict(fixed)
+        for j, wo in self.directional:
+            if j not in phases:
+                phases[j] = _terms.phase_value(ctx, medium, p, w, mi.Vector3f(wo), active)[0]
+        for j, position in self.points:     # toward the light
+            phases[j] = _terms.phase_value(ctx, medium, p, w, dr.normalize(mi.Point3f(position) - p), active)[0]
+        return phases
 
     def source(self, v, y, phases):
         """max(0, Σ_k v_k·Y_k + Σ_j p_j·v_j) per channel, from the moments v and the basis y."""
@@ -223,12 +230,7 @@ class _Along:
         g = self.grid
         p = mi.Point3f(dr.detach(p))
         v = g.lookup(ctx, p, active)
-        phases = dict(self.fixed)
-        for j, wo in g.directional:
-            if j not in phases:
-                phases[j] = _terms.phase_value(ctx, medium, p, self.w, mi.Vector3f(wo), active)[0]
-        for j, position in g.points:     # toward the light
-            phases[j] = _terms.phase_value(ctx, medium, p, self.w, dr.normalize(mi.Point3f(position) - p), active)[0]
+        phases = g.peak_phases(ctx, medium, p, self.w, active, self.fixed)
         return albedo * sigma_t * g.spectrum(g.source(v, self.y, phases))
 
 
