@@ -63,6 +63,15 @@ def render(scene, spp=1, seed=0):
     return np.array(mi.render(scene, spp=spp, seed=seed), np.float64)
 
 
+def same_render(a, b, rtol=1e-5):
+    """Two renders of one seed agree to float rounding. Not bit for bit: Dr.Jit's LLVM threads add the
+    film's splats (and reductions) in the order they finish, so on a machine with many threads the same
+    seed differs in the last bits (measured: 1.8e-7 on an 8x8 film at 16 threads, 0 at 2). Another seed
+    or another split of the samples differs by the Monte Carlo noise, orders of magnitude more."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= rtol * max(np.abs(a).max(), 1e-30)))
+
+
 def ladder(name, **params):
     return dict({"type": name, "rr_threshold": 0.0}, **params)
 

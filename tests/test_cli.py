@@ -324,6 +324,7 @@ def test_render_passes_are_short_and_fixed_by_the_sample_count(tmp_path, monkeyp
     time, so a slow machine (a clock 1000x slower here) gives the same image for the same seed (it used
     to size its passes by time: the same seed gave different images above 8 spp)."""
     import mitsuba as mi
+    from helpers import same_render
     from optical_models.app import render as render_mod
     scene = mi.load_file(str(scene_file(tmp_path)))
     calls, real = [], mi.render
@@ -337,7 +338,7 @@ def test_render_passes_are_short_and_fixed_by_the_sample_count(tmp_path, monkeyp
     clock = time.perf_counter
     monkeypatch.setattr(render_mod.time, "perf_counter", lambda: 1000.0 * clock())
     slow, _ = render_mod.render(scene, spp=40, progress=False, pass_rays=64 * 8)
-    assert calls[7:] == calls[:7] and np.array_equal(slow, image)
+    assert calls[7:] == calls[:7] and same_render(slow, image)
 
 
 def test_scene_errors_keep_their_cause(tmp_path, capsys):

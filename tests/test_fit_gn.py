@@ -16,6 +16,7 @@ from optical_models.fitting import fit as F
 from optical_models.fitting import views as V
 from optical_models.fitting.bridge import SceneRenderer
 from optical_models.fitting.optimise import normal_cg, normal_cholesky
+from helpers import same_render
 from test_fit import grid_scene, tf_scene, two_views
 
 
@@ -190,8 +191,8 @@ def test_one_pass_jacobian_equals_forward_mode_and_finite_differences(model, qua
     tangent of 1 on that control point (``jacobian``: the forward-mode replay, another pass), to
     1e-5 of the largest entry of tau's (emission's) columns: measured <= 5.3e-7 here (tau doubled:
     optical depths up to ~10 across the box, 0.8 per step), 2e-4 at neghip's opaque uniform start,
-    where A and I B cancel in float32. The images are the plain render's, exactly. Along a random
-    direction the columns give central differences (step 1e-3 relative, float32 renders) to 1e-3
+    where A and I B cancel in float32. The images are the plain render's to float rounding
+    (same_render). Along a random direction the columns give central differences (step 1e-3 relative, float32 renders) to 1e-3
     of the largest entry (measured 4e-5 ... 1.2e-4) where the render is smooth (no roulette)."""
     scene, vol = tf_scene()
     keys = F.resolve_keys(mi.traverse(scene), ["tf.tau", "tf.emission"])
@@ -201,7 +202,7 @@ def test_one_pass_jacobian_equals_forward_mode_and_finite_differences(model, qua
     x = r.values()
     x[keys[0]] = x[keys[0]] * np.float32(2)
     img, J = r.linearise(x, 5)
-    assert np.array_equal(img, r.render(x, 5))
+    assert same_render(img, r.render(x, 5))
     reference = r.jacobian(x, 5)
     assert J.shape == reference.shape == (24,) + r.image_shape
     for block in (slice(0, 12), slice(12, 24)):       # tau's columns, then the emission's

@@ -20,6 +20,7 @@ from optical_models.fitting import fit as F
 from optical_models.fitting import views as V
 from optical_models.fitting.bridge import SceneRenderer
 from optical_models.fitting.parallel import ViewPool, blocks
+from helpers import same_render
 
 SIZE, VIEWS, RTOL = 16, 4, 1e-5
 
@@ -114,11 +115,11 @@ def test_pool_products_and_loss_gradient_equal_the_serial_ones(ray_runtime):
     v = {key: rng.normal(size=x[key].shape).astype(np.float32)}
     with ViewPool(scene, sensors, None, [key], [position(serial, key)], target, 0, 2) as pool:
         assert pool.blocks == [(0, 2), (2, 2)]
-        np.testing.assert_array_equal(pool.render(x, 3), serial.render(x, 3))
-        np.testing.assert_array_equal(pool.jvp(x, 3, v), serial.jvp(x, 3, v))
+        assert same_render(pool.render(x, 3), serial.render(x, 3))
+        assert same_render(pool.jvp(x, 3, v), serial.jvp(x, 3, v))
         assert rel(pool.vjp(x, 3, w)[key], serial.vjp(x, 3, w)[key]) < RTOL
         x_small = {key: x[key][:2, :2, :2]}   # a coarse level: 8 unknowns, 8 columns
-        np.testing.assert_array_equal(pool.jacobian(x_small, 3), serial.jacobian(x_small, 3))
+        assert same_render(pool.jacobian(x_small, 3), serial.jacobian(x_small, 3))
         # the data term through JAX, as Run.objective uses it: one seed each, from 0
         for loss in ("l2", "l1"):
             rho = (lambda d: jnp.mean(d ** 2)) if loss == "l2" else (lambda d: jnp.mean(jnp.abs(d)))

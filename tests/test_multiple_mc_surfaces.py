@@ -8,7 +8,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from helpers import Z_CRIT, ad_fd, hetero_medium, mc_batches, z_tests
+from helpers import Z_CRIT, ad_fd, hetero_medium, mc_batches, same_render, z_tests
 
 def _surface_scene(medium, size=8, lights=("area",), extra=None):
     """A diffuse floor, a rough-plastic wall, the lights named, ``medium`` in a null cube, ``extra`` shapes."""
@@ -110,7 +110,7 @@ def test_deterministic_per_seed():
     scene = _surface_scene({"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.9}, lights=("area", "constant"))
     integ = mi.load_dict({"type": "dvr_multiple_mc"})
     a, b, c = (np.array(mi.render(scene, integrator=integ, spp=8, seed=s)) for s in (5, 5, 6))
-    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert same_render(a, b) and not same_render(a, c)
 
 
 @pytest.mark.parametrize("field,value", [("max_depth", -5), ("rr_depth", -3), ("rr_depth", 0),
