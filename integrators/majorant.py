@@ -108,59 +108,66 @@ def _homogeneous_range(medium):
 
 def _volume_range(medium, params, bbox):
     """One cell for a sigma_t that is not a grid: Mitsuba's own majorant (the volume's maximum);
-    the minorant is the smallest channel of a constant volume, else 0."""
+    a constant volume's channels bound it exactly on both sides, other volumes' minorant is 0."""
     with dr.suspend_grad():
         mei = dr.zeros(mi.MediumInteraction3f, 1)
         hi = float(np.max(np.array(medium.get_majorant(mei))))
-        lo = 0.0
+        grey = np.full((1, 1, 1), hi, np.float32)
         if any(k.endswith("sigma_t.value.value") for k in params.keys()):
             st, _, _ = optical_properties(medium, mi.Point3f(*map(float, bbox.center())), mi.Bool(True))
-            lo = float(np.min(np.array(st)))
-    return np.full((1, 1, 1), hi, np.float32), np.full((1, 1, 1), min(lo, hi), np.float32)
+            st = np.minimum(np.array(st, np.float32).ravel(), hi).reshape(1, 1, 1, -1)
+            return grey, st, st
+    return grey, np.zeros((1, 1, 1), np.float32), grey
 
 
 def medium_grid(scene, medium, cells, boundary_bbox):
-    """(bbox or None for unbounded, res (rx, ry, rz), majorant, minorant) of one medium;
-    the grids are numpy [rz, ry, rx] bounds of max- and min-channel extinction (the minorant of a
-    grid volume per channel, [rz, ry, rx, C])."""
+    """(bbox or None for unbounded, res (rx, ry, rz), majorant, minorant, channel majorant) of one
+    medium: numpy [rz, ry, rx] bounds of the max- and min-channel extinction, the minorant and
+    the channel majorant per channel ([rz, ry, rx, C]) where the volume gives them (grid and
+    constant volumes; else the grey bounds)."""
     if medium.is_homogeneous():
-        return (None, (1, 1, 1)) + _homogeneous_range(medium)
+        grid, low = _homogeneous_range(medium)
+        return None, (1, 1, 1), grid, low, grid
     if hasattr(medium, "majorant_grid"):
         bbox = mi.ScalarBoundingBox3f(medium.bbox())
         res = grid_resolution(bbox.extents(), medium.resolution(), cells)
         grid = np.asarray(medium.majorant_grid(res), np.float32)
         low = (np.asarray(medium.minorant_grid(res), np.float32) if hasattr(medium, "minorant_grid")
                else np.zeros_like(grid))
-        return bbox, res, grid, low
+        return bbox, res, grid, low, grid
     params = mi.traverse(medium)
     key = next((k for k in params.keys() if k.endswith("sigma_t.data")), None)
     bbox = _volume_bbox(medium, boundary_bbox)
     if bbox is None:
-        return boundary_bbox, (1, 1, 1), np.zeros((1, 1, 1), np.float32), np.zeros((1, 1, 1), np.float32)
+        zero = np.zeros((1, 1, 1), np.float32)
+        return boundary_bbox, (1, 1, 1), zero, zero, zero
     if key is None:
         return (bbox, (1, 1, 1)) + _volume_range(medium, params, bbox)
     data = np.array(params[key]) * float(params["scale"]) if "scale" in params else np.array(params[key])
     res = grid_resolution(bbox.extents(), data.shape[2::-1], cells)
     grid, low = block_max(data, res), block_max(data, res, np.min, channels=True)
+    high = block_max(data, res, channels=True)
     if not _verify(medium, bbox, res, grid, low):
         warnings.warn("dvr_multiple_mc: medium %r: sampled extinction exceeds the block bounds "
                       "(rotated volume?); using one global majorant" % medium.id())
         res = (1, 1, 1)
         grid, low = np.full((1, 1, 1), float(data.max()) * 1.01, np.float32), np.zeros((1, 1, 1), np.float32)
-    return bbox, res, grid, low
+        high = grid
+    return bbox, res, grid, low, high
 
 
 class MajorantTables:
     """Per-medium grid parameters gathered by medium index inside the kernel; ``homogeneous``
     flags the closed-form media; ``tracked`` / ``closed_form``: some medium is not / is homogeneous;
-    ``chromatic``: some homogeneous medium's channels differ. The minorant holds one value per
-    channel and cell (a grey minorant repeated)."""
+    ``chromatic``: some homogeneous medium's channels differ. The minorant ``low`` and the channel
+    majorant ``high`` hold one value per channel and cell (grey bounds repeated)."""
 
     def __init__(self, entries):
         nc = dr.size_v(mi.Spectrum)
-        bmin, bext, res, off, unb, data, low = [[0.0] * 3], [[1.0] * 3], [[1] * 3], [0], [True], [0.0], [0.0] * nc
+        bmin, bext, res, off, unb, data = [[0.0] * 3], [[1.0] * 3], [[1] * 3], [0], [True], [0.0]
+        low, high = [0.0] * nc, [0.0] * nc
         homogeneous, chromatic = [False], False
-        for bbox, r, grid, lgrid, hom, chrom in entries:
+        for bbox, r, grid, lgrid, hgrid, hom, chrom in entries:
             chromatic |= chrom
             homogeneous.append(hom)
             unbounded = bbox is None
@@ -172,7 +179,9 @@ class MajorantTables:
             data += list(np.asarray(grid, np.float32).ravel())
             g = np.asarray(grid, np.float32)
             lg = np.asarray(lgrid, np.float32).reshape(g.shape + (-1,))
+            hg = np.asarray(hgrid, np.float32).reshape(g.shape + (-1,))
             low += list(np.minimum(np.broadcast_to(lg, g.shape + (nc,)), g[..., None]).ravel())
+            high += list(np.minimum(np.broadcast_to(hg, g.shape + (nc,)), g[..., None]).ravel())
         t = np.array
         self.bmin = mi.Point3f(*t(bmin, np.float32).T)
         self.bext = mi.Vector3f(*t(bext, np.float32).T)
@@ -181,6 +190,7 @@ class MajorantTables:
         self.unbounded = mi.Bool(t(unb))
         self.data = mi.Float(t(data, np.float32))
         self.low = mi.Float(t(low, np.float32))
+        self.high = mi.Float(t(high, np.float32))
         self.homogeneous = mi.Bool(t(homogeneous))
         self.tracked, self.closed_form = not all(homogeneous[1:]), any(homogeneous[1:])
         self.chromatic = chromatic
@@ -203,12 +213,15 @@ def dda_start(tab, idx, o, d, t0, active):
 
 
 def dda_majorant(tab, idx, cell, active, minorant=False):
-    """Majorant of the cell (with ``minorant``: the pair (majorant, per-channel minorant))."""
+    """Majorant of the cell (with ``minorant``: (majorant, per-channel minorant, per-channel
+    majorant))."""
     res = dr.gather(mi.Vector3i, tab.res, idx, active)
     lin = dr.gather(mi.UInt32, tab.offset, idx, active) + \
         mi.UInt32((cell.z * res.y + cell.y) * res.x + cell.x)
     maj = dr.gather(mi.Float, tab.data, lin, active)
-    return (maj, dr.gather(mi.Spectrum, tab.low, lin, active)) if minorant else maj
+    if not minorant:
+        return maj
+    return maj, dr.gather(mi.Spectrum, tab.low, lin, active), dr.gather(mi.Spectrum, tab.high, lin, active)
 
 
 def dda_advance(tab, idx, d, cell, t_next, cross, seg_end, t1):

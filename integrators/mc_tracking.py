@@ -12,7 +12,9 @@ Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majora
   albedo for grey tau), so the mean of the RGB throughput beta never grows and no
   channel can blow up (Mitsuba issue #1846). Where the albedo is 0 (all channels) a
   path cannot scatter: there P_r = 0 and the null weight sigma_n/mu is ratio tracking,
-  a smooth estimator of the transmittance. Weighting absorption everywhere (P_r from
+  a smooth estimator of the transmittance; in a grid medium that only absorbs (every albedo and
+  emission parameter 0) the flight is the shadow rays' residual ratio tracking instead, without
+  roulette (exact for a constant volume). Weighting absorption everywhere (P_r from
   sigma_s alone) was measured 1.3-1.5x noisier per sample on Mitsuba's heterogeneous
   scenes at equal cost (``benchmarks/mitsuba_scenes.py``).
 * ``transmittance``: residual ratio tracking of a shadow ray across null-BSDF
@@ -32,7 +34,7 @@ import numpy as np
 from .majorant import MajorantTables, medium_grid, dda_clip, dda_start, dda_majorant, dda_advance
 from .media import MediumLanes, scene_media
 
-SHADOW_RESIDUAL = 2.0   # shadow rays' tentative-collision rate, in units of the cell's mu - c
+SHADOW_RESIDUAL = 2.0   # shadow rays' tentative-collision rate, in units of the cell's max_k (mu_k - c_k)
 
 
 class Media:
@@ -52,14 +54,17 @@ class Media:
             bounded = box.valid()
             if not bounded:
                 box = mi.ScalarBoundingBox3f(scene.bbox())
-            bbox, res, grid, low = medium_grid(scene, m, cells, box)
+            bbox, res, grid, low, high = medium_grid(scene, m, cells, box)
             if bbox is None and bounded:   # homogeneous inside boundary shapes: clip to them
                 bbox = mi.ScalarBoundingBox3f(box.min - 1e-4 * box.extents(), box.max + 1e-4 * box.extents())
             homogeneous = m.is_homogeneous()
-            entries.append((bbox, res, grid * (1 + margin), low, homogeneous,
+            entries.append((bbox, res, grid * (1 + margin), low, high * (1 + margin), homogeneous,
                             homogeneous and float(low.min()) < float(grid.max())))
         self.tables = MajorantTables(entries)
         self.scatters = any(_may_scatter(m) for m in self.lanes.media)
+        absorbing = [not m.is_homogeneous() and not _may_scatter(m) and not _may_emit(m) for m in self.lanes.media]
+        self.absorbing = mi.Bool([False] + absorbing)
+        self.any_absorbing = any(absorbing)
 
     def phase(self, med):
         """Each lane's phase function (``PhaseFunctionPtr``)."""
@@ -68,8 +73,18 @@ class Media:
 
 def _may_scatter(medium):
     """Whether some albedo parameter of ``medium`` is nonzero (or it has none)."""
-    values = [v for k, v in mi.traverse(medium).items() if "albedo" in k]
-    return not values or any(np.any(_leaf_values(v) != 0) for v in values)
+    return _nonzero(medium, "albedo", True)
+
+
+def _may_emit(medium):
+    """Whether some emission parameter of ``medium`` is nonzero (or it is a ``dvr`` medium without
+    one; Mitsuba's media do not emit)."""
+    return _nonzero(medium, "emission", hasattr(medium, "eval_optical"))
+
+
+def _nonzero(medium, name, missing):
+    values = [v for k, v in mi.traverse(medium).items() if name in k]
+    return missing if not values else any(np.any(_leaf_values(v) != 0) for v in values)
 
 
 def _leaf_values(v):
@@ -172,6 +187,14 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode, flight
         exact = ff & flight[0]
         t, scattered, absorbed, beta, L = _exact_flight(M, o, d, t, flight[1], t1, med, beta, L, δL, exact, mode)
         ff &= ~exact
+    if dr.hint(tab.tracked and M.any_absorbing, mode="scalar"):
+        # a grid medium that only absorbs: nothing to sample; T by residual ratio tracking
+        ab = ff & dr.gather(mi.Bool, M.absorbing, med, ff)
+        T = residual_tracking(M, sampler, o, d, t, t1, med, ab, mi.Spectrum(1.0), mode,
+                              None if is_primal else dr.detach(δL * L), roulette=False)
+        beta[ab] = beta * T
+        t[ab] = t1
+        ff &= ~ab
     if dr.hint(tab.tracked, mode="scalar"):
         cell, t_next = dda_start(tab, med, o, d, t, ff)
         tau = -dr.log(1 - sampler.next_1d(ff))
@@ -231,11 +254,12 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None, em
     """Residual ratio tracking of T along o + t·d, t < dist, across null surfaces and media changes.
 
     Per cell, the minorant c_k of each channel k (control) is integrated exactly,
-    exp(-c_k·l), and tentative collisions at rate lambda = SHADOW_RESIDUAL·(mu - min_k c_k)
-    weigh 1 - (tau_k - c_k)/lambda (Novák et al. 2014): weights nearer 1 than at the free
-    flights' tight majorant (3-8% less image variance on Mitsuba's heterogeneous scenes for 2-5%
-    more time, measured side by side at SHADOW_RESIDUAL 1, 2, 3); a homogeneous medium is thus
-    exact.
+    exp(-c_k·l), and tentative collisions at rate lambda = SHADOW_RESIDUAL·max_k (mu_k - c_k), mu_k
+    the channel's majorant, weigh 1 - (tau_k - c_k)/lambda (Novák et al. 2014, ``residual_tracking``):
+    weights nearer 1 than at the free flights' tight majorant (3-8% less image variance on
+    Mitsuba's heterogeneous scenes for 2-5% more time, measured side by side at SHADOW_RESIDUAL 1,
+    2, 3); a homogeneous medium is exact in closed form, a constant volume's cell by its exact
+    channel bounds.
     With ``adj`` (the contribution T multiplies) in backward mode, back-propagates δL·adj·dr/r
     for every factor r (``adj`` already holds δL).
 
@@ -266,30 +290,7 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None, em
                     T[hom] = T * dr.detach(T_hom)
                 T = _roulette(sampler, T, hom)
             if dr.hint(tab.tracked, mode="scalar"):
-                cell, t_next = dda_start(tab, med, o, d, t, rt)
-                tau = -dr.log(1 - sampler.next_1d(rt))
-                while rt:
-                    with dr.resume_grad(when=not is_primal):
-                        maj, ctl = dda_majorant(tab, med, cell, rt, minorant=True)
-                        rate = SHADOW_RESIDUAL * (maj - dr.min(ctl))
-                        seg_end = dr.minimum(dr.min(t_next), t1)
-                        dtau = rate * (seg_end - t)
-                        col = rt & (dtau > tau)
-                        cross = rt & ~col
-                        t_new = dr.select(col, t + tau / rate, seg_end)
-                        T[rt] = T * dr.exp(-ctl * (t_new - t))
-                        tau[cross] = tau - dtau
-                        t[rt] = t_new
-                        cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
-                        rt &= alive
-                        st, _, _ = lanes.properties(med, o + d * t, col)
-                        r = 1 - (st - ctl) / rate
-                        if dr.hint(not is_primal and adj is not None and dr.grad_enabled(r), mode="scalar"):
-                            dr.backward(r * dr.detach(dr.select(col & (r != 0), adj / r, 0.0)))
-                        T[col] = T * dr.detach(r)
-                        T = _roulette(sampler, T, rt)
-                        rt &= dr.any(T != 0)
-                        tau[col] = -dr.log(1 - sampler.next_1d(col))
+                T = residual_tracking(M, sampler, o, d, t, t1, med, rt, T, mode, adj)
         cross = active & (si.t < rem)
         if dr.hint(emitted, mode="scalar"):
             stop = active & ~(cross & mi.has_flag(si.bsdf().flags(), mi.BSDFFlags.Null) & (si.emitter(scene) == None))
@@ -302,3 +303,41 @@ def transmittance(M, scene, sampler, o, d, dist, med, active, mode, adj=None, em
             med[cross & si.is_medium_transition()] = lanes.index(si.target_medium(d))
         active &= cross & dr.any(T != 0)
     return R if emitted else T
+
+
+@dr.syntax
+def residual_tracking(M, sampler, o, d, t, t1, med, active, T, mode, adj=None, roulette=True):
+    """T times the residual ratio tracking estimate of the transmittance of o + s·d, t < s < t1, in
+    each lane's medium (a grid walked by DDA; ``transmittance``'s estimator), with Russian roulette
+    on a small T where ``roulette`` (without it, each seed's estimate is smooth in tau). With ``adj``
+    in backward mode, back-propagates δL·adj·dr/r for every factor r."""
+    is_primal = mode == dr.ADMode.Primal
+    tab, lanes = M.tables, M.lanes
+    rt, t, T = mi.Bool(active), mi.Float(t), mi.Spectrum(T)
+    cell, t_next = dda_start(tab, med, o, d, t, rt)
+    tau = -dr.log(1 - sampler.next_1d(rt))
+    while rt:
+        with dr.resume_grad(when=not is_primal):
+            _, ctl, high = dda_majorant(tab, med, cell, rt, minorant=True)
+            rate = SHADOW_RESIDUAL * dr.max(high - ctl)
+            rate = dr.select(rate > 0, rate, 1e-30)   # an exact control: no collisions
+            seg_end = dr.minimum(dr.min(t_next), t1)
+            dtau = rate * (seg_end - t)
+            col = rt & (dtau > tau)
+            cross = rt & ~col
+            t_new = dr.select(col, t + tau / rate, seg_end)
+            T[rt] = T * dr.exp(-ctl * (t_new - t))
+            tau[cross] = tau - dtau
+            t[rt] = t_new
+            cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
+            rt &= alive
+            st, _, _ = lanes.properties(med, o + d * t, col)
+            r = 1 - (st - ctl) / rate
+            if dr.hint(not is_primal and adj is not None and dr.grad_enabled(r), mode="scalar"):
+                dr.backward(r * dr.detach(dr.select(col & (r != 0), adj / r, 0.0)))
+            T[col] = T * dr.detach(r)
+            if dr.hint(roulette, mode="scalar"):
+                T = _roulette(sampler, T, rt)
+            rt &= dr.any(T != 0)
+            tau[col] = -dr.log(1 - sampler.next_1d(col))
+    return T

@@ -61,6 +61,8 @@ class MultipleMCIntegrator(RBIntegrator):
     * **free flight** by delta tracking against a majorant grid mu >= max_channel tau,
       walked by 3D-DDA (sparse media cost what their occupied cells cost); RGB extinction
       by history-aware spectral tracking (one grey majorant; see ``integrators.mc_tracking``);
+      in a grid medium that only absorbs (albedo and emission 0), the transmittance to the
+      surface by the shadow rays' residual ratio tracking (exact for a constant volume);
       a medium whose sigma_t is not a grid has one cell of Mitsuba's majorant; in a
       homogeneous medium the flight is sampled exactly before the scene is intersected
       (RGB tau: one channel, chosen by the throughput's share, and the MIS pdf over the
@@ -85,9 +87,9 @@ class MultipleMCIntegrator(RBIntegrator):
       shadow ray's sample is resampled from emitter candidates by the BSDF times the emitted
       radiance (RIS, ``integrators.mc_nee``; no shadow ray where that product is 0); its
       shadow ray crosses null surfaces and media with residual ratio tracking (exact in
-      homogeneous media, per-channel controls in RGB grids); combined with phase or BSDF
-      sampling by MIS (power heuristic), emitter hits weighted accordingly (full weight after
-      a delta lobe);
+      homogeneous media and constant volumes, per-channel controls and rates in RGB grids);
+      combined with phase or BSDF sampling by MIS (power heuristic), emitter hits weighted
+      accordingly (full weight after a delta lobe);
     * **Russian roulette** on max(beta)·eta² after ``rr_depth`` vertices.
 
     Gradients (``mi.render`` backward) follow prbvolpath's path replay with detached

@@ -233,6 +233,23 @@ def test_block_max_is_conservative():
     for k in range(3):
         assert np.array_equal(lo3[..., k], block_max(rgb[..., k], res, np.min))
     assert np.array_equal(block_max(rgb, res, np.min), lo3.min(-1))
+    hi3 = block_max(rgb, res, channels=True)   # the channel majorants (the shadow rays' rates)
+    for k in range(3):
+        assert np.array_equal(hi3[..., k], block_max(rgb[..., k], res))
+    assert np.array_equal(block_max(rgb, res), hi3.max(-1))
+
+
+def test_constant_rgb_volume_bounds_are_exact():
+    """A heterogeneous medium whose sigma_t is a constant RGB volume: each channel's minorant and
+    majorant are its value (so the shadow rays' residual tracking is exact), the grey majorant
+    the largest channel."""
+    from integrators.mc_tracking import Media
+    med = {"type": "heterogeneous", "albedo": 0.0,
+           "sigma_t": {"type": "constvolume", "value": {"type": "rgb", "value": [2.5, 2.0, 1.5]}}}
+    scene = mi.load_dict({"type": "scene", "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": med}})
+    tab = Media(scene, 16, 0.0).tables
+    assert np.allclose(np.array(tab.low)[3:], [2.5, 2.0, 1.5]) and np.allclose(np.array(tab.high)[3:], [2.5, 2.0, 1.5])
+    assert np.allclose(np.array(tab.data)[1:], 2.5)
 
 
 def test_params_and_registration():
@@ -391,20 +408,23 @@ def test_dvr_grid_vs_heterogeneous(kind, request):
 # of the same sample of the estimator (common random numbers).
 
 def _pinned_sigma():
-    """Random extinction with one voxel above the rest: with majorant_resolution 1 it sets the
-    single majorant, which perturbations elsewhere (v = 0 there) leave unchanged."""
+    """Random extinction with one voxel above the rest and one at 0: with majorant_resolution 1
+    they set the single majorant and minorant, which perturbations elsewhere (v = 0 there) leave
+    unchanged."""
     sigma = _sigma_grid("random")
     sigma[0, 0, 0, 0] = 4.0
+    sigma[-1, -1, -1, 0] = 0.0
     v = np.random.default_rng(4).uniform(-1, 1, sigma.shape).astype(np.float32)
-    v[0, 0, 0, 0] = 0
+    v[0, 0, 0, 0] = v[-1, -1, -1, 0] = 0
     return sigma, v
 
 
 @pytest.mark.parametrize("medium", ["dvr", "heterogeneous"])
 def test_extinction_gradient_free_flight_per_seed(medium):
-    """albedo 0, emission 0, max_depth 1: every tentative collision is null with weight
-    1 - tau/mu (mu fixed), so each seed's estimator is a polynomial in tau and its AD equals the
-    FD (h = 0.03) up to O(h²) and float32 rounding: |AD - FD| <= 1e-3·|FD| (measured <= 5e-5).
+    """albedo 0, emission 0, max_depth 1: the flight is residual ratio tracking without roulette,
+    every tentative collision weighs 1 - (tau - c)/lambda (the control c and the rate lambda fixed
+    by the pinned bounds), so each seed's estimator is a polynomial in tau and its AD equals the
+    FD (h = 0.03) up to O(h²) and float32 rounding: |AD - FD| <= 1e-3·|FD| (measured <= 4.5e-5).
     Before the adjoint fix the AD was exactly 0."""
     sigma, v = _pinned_sigma()
     med = _dvr_grid(sigma, 0.0, False) if medium == "dvr" else hetero_medium(sigma, albedo=0.0, g=0.3)
