@@ -95,6 +95,29 @@ def emitters_in_media(scene):
     return inside and not any(dr.all(mi.has_flag(s.bsdf().flags(), mi.BSDFFlags.Null)) for s in lights)
 
 
+def sealed_media(scene, media):
+    """Per medium of ``media``: whether no emitter sample from inside it can reach a light. It
+    is only ever a shape's interior (no sensor is in it), behind BSDFs with delta lobes only (a
+    smooth dielectric or conductor: every shadow ray ends there), and every emitter of the scene
+    is infinite or directional (none can lie inside)."""
+    far = (mi.EmitterFlags.Infinite, mi.EmitterFlags.DeltaDirection)
+    if not all(any(mi.has_flag(e.flags(), f) for f in far) for e in scene.emitters()):
+        return [False] * len(media)
+    viewed = [s.get_medium().ptr for s in scene.sensors() if s.get_medium() is not None]
+
+    def sealed(m):
+        inner = [sh for sh in scene.shapes() if sh.interior_medium() is not None and sh.interior_medium().ptr == m.ptr]
+        outer = [sh for sh in scene.shapes() if sh.exterior_medium() is not None and sh.exterior_medium().ptr == m.ptr]
+        return (bool(inner) and not outer and m.ptr not in viewed
+                and all(bool(dr.all(_only_delta(sh.bsdf()))) for sh in inner))
+    return [sealed(m) for m in media]
+
+
+def _only_delta(bsdf):
+    null, delta, smooth = _flags(bsdf, mi.Bool(True))
+    return delta & ~null & ~smooth
+
+
 def null_lobe(sampler, si, hit):
     """(crossed, weight, pending, bs, w) at the ``crossable`` hits ``hit``. A pure null boundary is
     crossed with weight 1 and draws nothing; any other BSDF is sampled once (``bsdf.sample``, the

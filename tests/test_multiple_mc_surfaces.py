@@ -53,6 +53,29 @@ def test_point_directional_constant_lights_and_dielectric_vs_volpath():
         assert np.abs(z_tests(ours, ref, tile=4)).max() < Z_CRIT
 
 
+def test_medium_sealed_in_smooth_dielectric_vs_volpath():
+    """A scattering medium inside a smooth dielectric sphere under a sun and a sky: no emitter
+    sample from inside can reach a light, so its vertices draw none (``surfaces.sealed_media``);
+    the image is volpath's (z-tests at Z_CRIT). A point light, which could lie inside, or a thin
+    dielectric (a null lobe) leaves the medium unsealed."""
+    from integrators.surfaces import sealed_media
+
+    def glass(bsdf):
+        return {"glass": {"type": "sphere", "radius": 0.6, "bsdf": bsdf,
+                          "interior": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.9}}}
+    smooth = {"type": "dielectric", "int_ior": 1.33}
+    scene = _surface_scene(None, lights=("directional", "constant"), extra=glass(smooth))
+    media = [s.interior_medium() for s in scene.shapes() if s.interior_medium() is not None]
+    assert sealed_media(scene, media) == [True]
+    for lights, bsdf in ((("point", "constant"), smooth), (("directional",), {"type": "thindielectric"})):
+        other = _surface_scene(None, lights=lights, extra=glass(bsdf))
+        assert sealed_media(other, [s.interior_medium() for s in other.shapes() if s.interior_medium()]) == [False]
+    ours = mc_batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 8}), 32, 4, 700)
+    ref = mc_batches(scene, mi.load_dict({"type": "volpath", "max_depth": 8}), 32, 4, 710)
+    assert ours.mean() > 0.05
+    assert np.abs(z_tests(ours, ref, tile=4)).max() < Z_CRIT
+
+
 def _scalar_ad_fd(scene, integ, suffix, h, seeds, spp):
     """Per seed: (AD, FD) of d(mean image)/d(params[key]) for a Color3f parameter moved in all channels."""
     params = mi.traverse(scene)
