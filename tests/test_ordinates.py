@@ -287,6 +287,12 @@ def test_dsa_reaches_the_unaccelerated_fixed_point_in_fewer_sweeps():
     err = {a: float(np.linalg.norm(np.asarray(r.scatter) - s_ref) / np.linalg.norm(s_ref)) for a, r in runs.items()}
     assert runs["dsa"].converged and err["dsa"] < 1e-3
     assert runs["dsa"].iterations < 0.7 * runs[None].iterations
+    # converged is the solver's own stop, the 2-norm residual here: at tol 1e-7 it stops after 17 of
+    # 200 sweeps with a max-norm residual of 2e-7 (it used to say converged=False, with a warning)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tight = ordinates.solve_ordinates(m, LIGHT, order=4, tol=1e-7, method="gmres")
+    assert tight.converged and tight.iterations < 100
     auto = ordinates.solve_ordinates(m, LIGHT, order=4, tol=1e-3)
     assert auto.method.endswith("gmres") and auto.info["spectral_radius"] > 0.6
     with pytest.raises(InputError, match="'accelerate'"):

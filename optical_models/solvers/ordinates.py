@@ -303,7 +303,9 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     fine: the same medium on f³ times the cells, from which the lights' first-collision source is taken
     (``first_collision.lights``; default: this grid's own walk);
     max_iter: the most sweeps + matvecs (non-convergence is reported: converged=False and a
-    RuntimeWarning).
+    RuntimeWarning); converged is the solver's own stop test (source iteration's change; on the
+    GMRES path the max-norm residual, with DSA the 2-norm one), the reported residual the max-norm
+    relative residual of one more sweep.
     Ray effects: with order <= 4 and a grid whose largest optical depth along an axis is < 1 the
     collided radiance shows streaks along the quadrature directions; a RuntimeWarning says so.
     """
@@ -378,12 +380,11 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     if method == "gmres":
         if accelerate == "dsa":
             acc = jax.lax.stop_gradient(dsa.operator(medium, dsa.mean_cosine(phase)))
-            psi, done, _ = _newton_krylov(dims, cst + ((acc[0], acc[1], wj),), min(restart, DSA_RESTART),
-                                          max(max_iter - steps - 1, 0),
-                                          psi, tol, medium.spacing)
+            psi, done, ok = _newton_krylov(dims, cst + ((acc[0], acc[1], wj),), min(restart, DSA_RESTART),
+                                           max(max_iter - steps - 1, 0),
+                                           psi, tol, medium.spacing)
         else:
-            psi, done, _ = _newton_krylov(dims, cst, restart, max(max_iter - steps - 1, 0), psi, tol)
-        ok = None
+            psi, done, ok = _newton_krylov(dims, cst, restart, max(max_iter - steps - 1, 0), psi, tol)
         # one more source iteration: the verified result, and gradients
         psi = optx.fixed_point(transport, solver, psi, args, max_steps=1, throw=False, adjoint=adj).value
         steps = steps + done + 1
@@ -392,8 +393,6 @@ def solve_ordinates(medium, lights=None, *, order=4, phase="isotropic", tol=1e-4
     f = _fields(dims, shape, medium.voxel_volume, psi, args, wj, flux, jnp.asarray(dirs, jnp.float32), sig,
                 direct.fluence.reshape(n, nc), phi_sky, emission.reshape(n, nc))
     residual = f.pop("residual")
-    if ok is None:
-        ok = residual <= tol
     radiance = psi.reshape((len(wts),) + shape + (nc,))
     if sky is not None:
         sky_rad = sky_rad.reshape(radiance.shape)
