@@ -99,7 +99,8 @@ class MultipleMCIntegrator(RBIntegrator):
     sampling, in the medium parameters (extinction, albedo, emission, phase): collision
     weights, emission, phase values and ratio-tracking factors are re-evaluated attached
     and back-propagated with the replayed remaining radiance. BSDF, emitter and shape
-    parameters are not differentiated. Renders are deterministic per seed.
+    parameters are not differentiated. Renders are deterministic per seed, to float rounding
+    (Dr.Jit's threads add the film's splats in the order they finish: 2e-7 apart at 16 threads).
 
     **Where it fails:** forward-mode differentiation is refused. A majorant that does not
     bound the extinction (a rotated grid whose block bounds fail the sampled check) falls
