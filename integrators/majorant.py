@@ -159,13 +159,14 @@ def medium_grid(scene, medium, cells, boundary_bbox):
 class MajorantTables:
     """Per-medium grid parameters gathered by medium index inside the kernel; ``homogeneous``
     flags the closed-form media; ``tracked`` / ``closed_form``: some medium is not / is homogeneous;
-    ``chromatic``: some homogeneous medium's channels differ. The minorant ``low`` and the channel
-    majorant ``high`` hold one value per channel and cell (grey bounds repeated)."""
+    ``chromatic``: some homogeneous medium's channels differ. The minorant ``low`` holds one value
+    per channel and cell (a grey bound repeated), ``spread`` per cell the largest channel range
+    max_k (mu_k - c_k) of the channel majorants mu_k over it (the shadow rays' residual rate)."""
 
     def __init__(self, entries):
         nc = dr.size_v(mi.Spectrum)
         bmin, bext, res, off, unb, data = [[0.0] * 3], [[1.0] * 3], [[1] * 3], [0], [True], [0.0]
-        low, high = [0.0] * nc, [0.0] * nc
+        low, spread = [0.0] * nc, [0.0]
         homogeneous, chromatic = [False], False
         for bbox, r, grid, lgrid, hgrid, hom, chrom in entries:
             chromatic |= chrom
@@ -180,8 +181,10 @@ class MajorantTables:
             g = np.asarray(grid, np.float32)
             lg = np.asarray(lgrid, np.float32).reshape(g.shape + (-1,))
             hg = np.asarray(hgrid, np.float32).reshape(g.shape + (-1,))
-            low += list(np.minimum(np.broadcast_to(lg, g.shape + (nc,)), g[..., None]).ravel())
-            high += list(np.minimum(np.broadcast_to(hg, g.shape + (nc,)), g[..., None]).ravel())
+            lo = np.minimum(np.broadcast_to(lg, g.shape + (nc,)), g[..., None])
+            hi = np.minimum(np.broadcast_to(hg, g.shape + (nc,)), g[..., None])
+            low += list(lo.ravel())
+            spread += list((hi - lo).max(-1).ravel())
         t = np.array
         self.bmin = mi.Point3f(*t(bmin, np.float32).T)
         self.bext = mi.Vector3f(*t(bext, np.float32).T)
@@ -190,14 +193,26 @@ class MajorantTables:
         self.unbounded = mi.Bool(t(unb))
         self.data = mi.Float(t(data, np.float32))
         self.low = mi.Float(t(low, np.float32))
-        self.high = mi.Float(t(high, np.float32))
+        self.spread = mi.Float(t(spread, np.float32))
         self.homogeneous = mi.Bool(t(homogeneous))
         self.tracked, self.closed_form = not all(homogeneous[1:]), any(homogeneous[1:])
         self.chromatic = chromatic
 
 
+class Walk:
+    """What a DDA walk along one ray reads of its lane's grid at every step, gathered once per ray:
+    the resolution, the table offset, each axis' cell-crossing increment in t and step sign."""
+
+    def __init__(self, tab, idx, d, active):
+        bext = dr.gather(mi.Vector3f, tab.bext, idx, active)
+        self.res = dr.gather(mi.Vector3i, tab.res, idx, active)
+        self.offset = dr.gather(mi.UInt32, tab.offset, idx, active)
+        self.dt = dr.abs(bext / (mi.Vector3f(self.res) * d))
+        self.step = mi.Vector3i(dr.select(d > 0, 1, -1))
+
+
 def dda_start(tab, idx, o, d, t0, active):
-    """Cell and next axis-crossing distances of the point o + d·t0 (inside medium ``idx``)."""
+    """(cell, next axis-crossing distances, ``Walk``) of the point o + d·t0 (inside medium ``idx``)."""
     bmin = dr.gather(mi.Point3f, tab.bmin, idx, active)
     bext = dr.gather(mi.Vector3f, tab.bext, idx, active)
     res = mi.Vector3f(dr.gather(mi.Vector3i, tab.res, idx, active))
@@ -209,49 +224,42 @@ def dda_start(tab, idx, o, d, t0, active):
     edge = mi.Vector3f(cell) + dr.select(dl > 0, 1.0, 0.0)
     t_next = dr.select(dl != 0, t0 + (edge - u) / dl, dr.inf)
     t_next = dr.select(unb, dr.inf, dr.maximum(t_next, t0))
-    return cell, t_next
+    return cell, t_next, Walk(tab, idx, d, active)
 
 
-def dda_majorant(tab, idx, cell, active, minorant=False):
-    """Majorant of the cell (with ``minorant``: (majorant, per-channel minorant, per-channel
-    majorant))."""
-    res = dr.gather(mi.Vector3i, tab.res, idx, active)
-    lin = dr.gather(mi.UInt32, tab.offset, idx, active) + \
-        mi.UInt32((cell.z * res.y + cell.y) * res.x + cell.x)
+def dda_majorant(tab, walk, cell, active, minorant=False):
+    """Majorant of the cell (with ``minorant``: (majorant, per-channel minorant, spread))."""
+    lin = walk.offset + mi.UInt32((cell.z * walk.res.y + cell.y) * walk.res.x + cell.x)
     maj = dr.gather(mi.Float, tab.data, lin, active)
     if not minorant:
         return maj
-    return maj, dr.gather(mi.Spectrum, tab.low, lin, active), dr.gather(mi.Spectrum, tab.high, lin, active)
+    return maj, dr.gather(mi.Spectrum, tab.low, lin, active), dr.gather(mi.Float, tab.spread, lin, active)
 
 
-def dda_advance(tab, idx, d, cell, t_next, cross, seg_end, t1):
+def dda_advance(walk, cell, t_next, cross, seg_end, t1):
     """After a lane crossed to the end of its cell (``cross``), step to the next cell.
 
     Returns (cell, t_next, alive): alive is False where the segment ended (t1
     reached) or the ray left the grid."""
     leave = cross & (seg_end >= t1)
     step = cross & ~leave
-    c2, n2, inside = dda_step(tab, idx, d, cell, t_next, step)
+    c2, n2, inside = dda_step(walk, cell, t_next)
     return (dr.select(step, c2, cell), dr.select(step, n2, t_next),
             ~(leave | (cross & ~inside)))
 
 
-def dda_step(tab, idx, d, cell, t_next, active):
+def dda_step(walk, cell, t_next):
     """Advance to the next cell; returns (cell, t_next, inside grid)."""
-    bext = dr.gather(mi.Vector3f, tab.bext, idx, active)
-    res = dr.gather(mi.Vector3i, tab.res, idx, active)
-    dt = dr.abs(bext / (mi.Vector3f(res) * d))
     ax = t_next.x <= dr.minimum(t_next.y, t_next.z)
     ay = ~ax & (t_next.y <= t_next.z)
     az = ~ax & ~ay
-    step = mi.Vector3i(dr.select(d > 0, 1, -1))
-    cell = mi.Vector3i(dr.select(ax, cell.x + step.x, cell.x),
-                       dr.select(ay, cell.y + step.y, cell.y),
-                       dr.select(az, cell.z + step.z, cell.z))
-    t_next = mi.Vector3f(dr.select(ax, t_next.x + dt.x, t_next.x),
-                         dr.select(ay, t_next.y + dt.y, t_next.y),
-                         dr.select(az, t_next.z + dt.z, t_next.z))
-    inside = dr.all((cell >= 0) & (cell < res))
+    cell = mi.Vector3i(dr.select(ax, cell.x + walk.step.x, cell.x),
+                       dr.select(ay, cell.y + walk.step.y, cell.y),
+                       dr.select(az, cell.z + walk.step.z, cell.z))
+    t_next = mi.Vector3f(dr.select(ax, t_next.x + walk.dt.x, t_next.x),
+                         dr.select(ay, t_next.y + walk.dt.y, t_next.y),
+                         dr.select(az, t_next.z + walk.dt.z, t_next.z))
+    inside = dr.all((cell >= 0) & (cell < walk.res))
     return cell, t_next, inside
 
 

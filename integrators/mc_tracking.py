@@ -196,18 +196,18 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode, flight
         t[ab] = t1
         ff &= ~ab
     if dr.hint(tab.tracked, mode="scalar"):
-        cell, t_next = dda_start(tab, med, o, d, t, ff)
+        cell, t_next, walk = dda_start(tab, med, o, d, t, ff)
         tau = -dr.log(1 - sampler.next_1d(ff))
         while ff:
             with dr.resume_grad(when=not is_primal):
-                maj = dda_majorant(tab, med, cell, ff)
+                maj = dda_majorant(tab, walk, cell, ff)
                 seg_end = dr.minimum(dr.min(t_next), t1)
                 dtau = maj * (seg_end - t)
                 col = ff & (dtau > tau)
                 cross = ff & ~col
                 tau[cross] = tau - dtau
                 t[cross] = seg_end
-                cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
+                cell, t_next, alive = dda_advance(walk, cell, t_next, cross, seg_end, t1)
                 ff &= alive
 
                 t[col] = t + tau / maj
@@ -314,12 +314,12 @@ def residual_tracking(M, sampler, o, d, t, t1, med, active, T, mode, adj=None, r
     is_primal = mode == dr.ADMode.Primal
     tab, lanes = M.tables, M.lanes
     rt, t, T = mi.Bool(active), mi.Float(t), mi.Spectrum(T)
-    cell, t_next = dda_start(tab, med, o, d, t, rt)
+    cell, t_next, walk = dda_start(tab, med, o, d, t, rt)
     tau = -dr.log(1 - sampler.next_1d(rt))
     while rt:
         with dr.resume_grad(when=not is_primal):
-            _, ctl, high = dda_majorant(tab, med, cell, rt, minorant=True)
-            rate = SHADOW_RESIDUAL * dr.max(high - ctl)
+            _, ctl, spread = dda_majorant(tab, walk, cell, rt, minorant=True)
+            rate = SHADOW_RESIDUAL * spread
             rate = dr.select(rate > 0, rate, 1e-30)   # an exact control: no collisions
             seg_end = dr.minimum(dr.min(t_next), t1)
             dtau = rate * (seg_end - t)
@@ -329,7 +329,7 @@ def residual_tracking(M, sampler, o, d, t, t1, med, active, T, mode, adj=None, r
             T[rt] = T * dr.exp(-ctl * (t_new - t))
             tau[cross] = tau - dtau
             t[rt] = t_new
-            cell, t_next, alive = dda_advance(tab, med, d, cell, t_next, cross, seg_end, t1)
+            cell, t_next, alive = dda_advance(walk, cell, t_next, cross, seg_end, t1)
             rt &= alive
             st, _, _ = lanes.properties(med, o + d * t, col)
             r = 1 - (st - ctl) / rate

@@ -241,14 +241,14 @@ def test_block_max_is_conservative():
 
 def test_constant_rgb_volume_bounds_are_exact():
     """A heterogeneous medium whose sigma_t is a constant RGB volume: each channel's minorant and
-    majorant are its value (so the shadow rays' residual tracking is exact), the grey majorant
-    the largest channel."""
+    majorant are its value (spread 0: the shadow rays' residual tracking is exact), the grey
+    majorant the largest channel."""
     from integrators.mc_tracking import Media
     med = {"type": "heterogeneous", "albedo": 0.0,
            "sigma_t": {"type": "constvolume", "value": {"type": "rgb", "value": [2.5, 2.0, 1.5]}}}
     scene = mi.load_dict({"type": "scene", "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": med}})
     tab = Media(scene, 16, 0.0).tables
-    assert np.allclose(np.array(tab.low)[3:], [2.5, 2.0, 1.5]) and np.allclose(np.array(tab.high)[3:], [2.5, 2.0, 1.5])
+    assert np.allclose(np.array(tab.low)[3:], [2.5, 2.0, 1.5]) and np.array(tab.spread)[1] == 0
     assert np.allclose(np.array(tab.data)[1:], 2.5)
 
 
