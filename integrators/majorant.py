@@ -203,11 +203,10 @@ class Walk:
     """What a DDA walk along one ray reads of its lane's grid at every step, gathered once per ray:
     the resolution, the table offset, each axis' cell-crossing increment in t and step sign."""
 
-    def __init__(self, tab, idx, d, active):
-        bext = dr.gather(mi.Vector3f, tab.bext, idx, active)
-        self.res = dr.gather(mi.Vector3i, tab.res, idx, active)
+    def __init__(self, tab, idx, d, bext, res, active):
+        self.res = res
         self.offset = dr.gather(mi.UInt32, tab.offset, idx, active)
-        self.dt = dr.abs(bext / (mi.Vector3f(self.res) * d))
+        self.dt = dr.abs(bext / (mi.Vector3f(res) * d))
         self.step = mi.Vector3i(dr.select(d > 0, 1, -1))
 
 
@@ -215,7 +214,8 @@ def dda_start(tab, idx, o, d, t0, active):
     """(cell, next axis-crossing distances, ``Walk``) of the point o + d·t0 (inside medium ``idx``)."""
     bmin = dr.gather(mi.Point3f, tab.bmin, idx, active)
     bext = dr.gather(mi.Vector3f, tab.bext, idx, active)
-    res = mi.Vector3f(dr.gather(mi.Vector3i, tab.res, idx, active))
+    ires = dr.gather(mi.Vector3i, tab.res, idx, active)
+    res = mi.Vector3f(ires)
     unb = dr.gather(mi.Bool, tab.unbounded, idx, active)
     scale = res / bext
     u = (o + d * t0 - bmin) * scale
@@ -224,7 +224,7 @@ def dda_start(tab, idx, o, d, t0, active):
     edge = mi.Vector3f(cell) + dr.select(dl > 0, 1.0, 0.0)
     t_next = dr.select(dl != 0, t0 + (edge - u) / dl, dr.inf)
     t_next = dr.select(unb, dr.inf, dr.maximum(t_next, t0))
-    return cell, t_next, Walk(tab, idx, d, active)
+    return cell, t_next, Walk(tab, idx, d, bext, ires, active)
 
 
 def dda_majorant(tab, walk, cell, active, minorant=False):

@@ -61,8 +61,9 @@ class Media:
             entries.append((bbox, res, grid * (1 + margin), low, high * (1 + margin), homogeneous,
                             homogeneous and float(low.min()) < float(grid.max())))
         self.tables = MajorantTables(entries)
-        self.scatters = any(_may_scatter(m) for m in self.lanes.media)
-        absorbing = [not m.is_homogeneous() and not _may_scatter(m) and not _may_emit(m) for m in self.lanes.media]
+        scatters = [_may_scatter(m) for m in self.lanes.media]   # reads the albedo parameters once
+        self.scatters = any(scatters)
+        absorbing = [not m.is_homogeneous() and not s and not _may_emit(m) for m, s in zip(self.lanes.media, scatters)]
         self.absorbing = mi.Bool([False] + absorbing)
         self.any_absorbing = any(absorbing)
 

@@ -216,11 +216,11 @@ class MultipleMCIntegrator(RBIntegrator):
             if dr.hint(lights_inside, mode="scalar"):
                 # a light met straight on in a homogeneous medium: its emission times the exact T
                 # instead of the free flight's Bernoulli (the hit itself is then not scored)
-                expected = active & flight[0] & si.is_valid() & (si.emitter(scene) != None) & \
-                    ~((hide | seen) & (depth == 0))
+                light = si.emitter(scene)
+                expected = active & flight[0] & si.is_valid() & (light != None) & ~((hide | seen) & (depth == 0))
                 with dr.suspend_grad():
                     L_e = beta * _hit_weight(scene, si, last_p, last_pdf, last_delta, last_nee, expected) * \
-                        si.emitter(scene).eval(si, expected)
+                        light.eval(si, expected)
                 _, t0, t1 = dda_clip(M.tables, med, o, d, si.t, expected)
                 with dr.resume_grad(when=not is_primal):
                     sigma_t, _, _ = M.lanes.properties(med, o + d * t0, expected)
