@@ -7,6 +7,13 @@ tau over every voxel whose trilinear support touches the cell; a ray walks the
 cells with a 3D digital differential analyser and samples free flights
 piecewise: t with  -ln(1-u) = integral_0^t mu(s) ds.
 
+Cells trade DDA steps against tentative collisions: a cell step costs about what a lookup at a
+tentative collision costs, so a grid whose bound is as tight at one cell (a smooth RGB field
+whose channels peak in different places) walks 3x faster without cells, and a sparse one wants
+32-64. ``walk_cost`` models the work per unit length of a free flight and a shadow ray, and each
+medium gets the ``AUTO_CELLS`` resolution where it is least unless the user fixes one
+(``benchmarks/majorant_cells.py`` times the walks at every resolution beside the choice).
+
 Homogeneous media get one unbounded cell (no DDA steps) and are flagged, so that
 the trackers use closed forms there (exp(-tau·l); free flights sampled exactly).
 Tables of every medium of a scene are concatenated so that the traversal is
@@ -120,21 +127,31 @@ def _volume_range(medium, params, bbox):
     return grey, np.zeros((1, 1, 1), np.float32), grey
 
 
-def medium_grid(scene, medium, cells, boundary_bbox):
+AUTO_CELLS = (1, 2, 4, 8, 16, 32, 64)   # the resolutions an automatic majorant grid chooses from
+LOOKUP_COST = 1.5   # a tentative collision (a medium lookup) in DDA cell steps: least squares over
+                    # the walk times of benchmarks/majorant_cells.py gave 1-1.4 for free flights
+
+
+def medium_grid(scene, medium, cells, boundary_bbox, residual, memo=None):
     """(bbox or None for unbounded, res (rx, ry, rz), majorant, minorant, channel majorant) of one
     medium: numpy [rz, ry, rx] bounds of the max- and min-channel extinction, the minorant and
     the channel majorant per channel ([rz, ry, rx, C]) where the volume gives them (grid and
-    constant volumes; else the grey bounds)."""
+    constant volumes; else the grey bounds). A grid medium gets ``cells`` cells along its longest
+    axis, or with ``cells`` None the ``AUTO_CELLS`` resolution of least ``walk_cost`` (``residual``:
+    the shadow rays' collision rate in units of the cell's ``spread``); ``memo`` (a dict, voxel
+    counts -> resolution) keeps that choice for the next build of the same medium."""
     if medium.is_homogeneous():
         grid, low = _homogeneous_range(medium)
         return None, (1, 1, 1), grid, low, grid
     if hasattr(medium, "majorant_grid"):
         bbox = mi.ScalarBoundingBox3f(medium.bbox())
-        res = grid_resolution(bbox.extents(), medium.resolution(), cells)
-        grid = np.asarray(medium.majorant_grid(res), np.float32)
-        low = (np.asarray(medium.minorant_grid(res), np.float32) if hasattr(medium, "minorant_grid")
-               else np.zeros_like(grid))
-        return bbox, res, grid, low, grid
+
+        def bounds(res):
+            grid = np.asarray(medium.majorant_grid(res), np.float32)
+            low = (np.asarray(medium.minorant_grid(res), np.float32) if hasattr(medium, "minorant_grid")
+                   else np.zeros_like(grid))
+            return grid, low, grid
+        return (bbox,) + _cheapest(bbox, medium.resolution(), cells, bounds, residual, memo)
     params = mi.traverse(medium)
     key = next((k for k in params.keys() if k.endswith("sigma_t.data")), None)
     bbox = _volume_bbox(medium, boundary_bbox)
@@ -144,9 +161,10 @@ def medium_grid(scene, medium, cells, boundary_bbox):
     if key is None:
         return (bbox, (1, 1, 1)) + _volume_range(medium, params, bbox)
     data = np.array(params[key]) * float(params["scale"]) if "scale" in params else np.array(params[key])
-    res = grid_resolution(bbox.extents(), data.shape[2::-1], cells)
-    grid, low = block_max(data, res), block_max(data, res, np.min, channels=True)
-    high = block_max(data, res, channels=True)
+
+    def bounds(res):
+        return block_max(data, res), block_max(data, res, np.min, channels=True), block_max(data, res, channels=True)
+    res, grid, low, high = _cheapest(bbox, data.shape[2::-1], cells, bounds, residual, memo)
     if not _verify(medium, bbox, res, grid, low):
         warnings.warn("dvr_multiple_mc: medium %r: sampled extinction exceeds the block bounds "
                       "(rotated volume?); using one global majorant" % medium.id())
@@ -154,6 +172,50 @@ def medium_grid(scene, medium, cells, boundary_bbox):
         grid, low = np.full((1, 1, 1), float(data.max()) * 1.01, np.float32), np.zeros((1, 1, 1), np.float32)
         high = grid
     return bbox, res, grid, low, high
+
+
+def _cheapest(bbox, voxels, cells, bounds, residual, memo):
+    """(res, majorant, minorant, channel majorant) at ``cells`` cells along the longest axis, else at
+    the ``AUTO_CELLS`` resolution of least ``walk_cost``, or the one ``memo`` holds for these
+    ``voxels`` (``bounds(res)``: the three bounds at a resolution)."""
+    key = tuple(int(v) for v in voxels)
+    if not cells and memo is not None and key in memo:
+        return (memo[key],) + tuple(bounds(memo[key]))
+    best, seen = None, set()
+    for c in (cells,) if cells else AUTO_CELLS:
+        res = grid_resolution(bbox.extents(), voxels, c)
+        if res in seen:
+            continue
+        seen.add(res)
+        b = bounds(res)
+        cost = walk_cost(bbox.extents(), res, *b, residual)
+        if best is None or cost < best[0]:
+            best = (cost, res) + tuple(b)
+    if not cells and memo is not None:
+        memo[key] = best[1]
+    return best[1:]
+
+
+def walk_cost(extent, res, grid, low, high, residual):
+    """Expected work per unit length of a free flight plus a shadow ray of random direction and
+    position in the box: each walks sum_i |d_i|·res_i/extent_i cell steps (1/2 per axis on average
+    over directions) and meets tentative collisions at the majorant (the free flight) and at
+    ``residual``·spread (the shadow ray), their volume means; a collision costs ``LOOKUP_COST``
+    steps."""
+    steps = 0.5 * float(np.sum(np.asarray(res, np.float64) / np.maximum(np.asarray(extent, np.float64), 1e-30)))
+    collisions = float(np.mean(grid)) + residual * float(np.mean(channel_spread(grid, low, high)[1]))
+    return 2 * steps + LOOKUP_COST * collisions
+
+
+def channel_spread(grid, low, high):
+    """(minorant per channel, spread) of cell bounds: the minorant ``low`` and channel majorant
+    ``high`` (grey or per channel) clamped to the majorant ``grid``, and per cell the largest
+    channel range max_k (mu_k - c_k)."""
+    nc = dr.size_v(mi.Spectrum)
+    g = np.asarray(grid, np.float32)
+    lo = np.minimum(np.broadcast_to(np.asarray(low, np.float32).reshape(g.shape + (-1,)), g.shape + (nc,)), g[..., None])
+    hi = np.minimum(np.broadcast_to(np.asarray(high, np.float32).reshape(g.shape + (-1,)), g.shape + (nc,)), g[..., None])
+    return lo, (hi - lo).max(-1)
 
 
 class MajorantTables:
@@ -178,13 +240,9 @@ class MajorantTables:
             off.append(len(data))
             unb.append(unbounded)
             data += list(np.asarray(grid, np.float32).ravel())
-            g = np.asarray(grid, np.float32)
-            lg = np.asarray(lgrid, np.float32).reshape(g.shape + (-1,))
-            hg = np.asarray(hgrid, np.float32).reshape(g.shape + (-1,))
-            lo = np.minimum(np.broadcast_to(lg, g.shape + (nc,)), g[..., None])
-            hi = np.minimum(np.broadcast_to(hg, g.shape + (nc,)), g[..., None])
+            lo, sp = channel_spread(grid, lgrid, hgrid)
             low += list(lo.ravel())
-            spread += list((hi - lo).max(-1).ravel())
+            spread += list(sp.ravel())
         t = np.array
         self.bmin = mi.Point3f(*t(bmin, np.float32).T)
         self.bext = mi.Vector3f(*t(bext, np.float32).T)

@@ -38,15 +38,18 @@ SHADOW_RESIDUAL = 2.0   # shadow rays' tentative-collision rate, in units of the
 
 
 class Media:
-    """The media of a scene: the lane table, the majorant tables (``majorant_margin`` of slack
+    """The media of a scene: the lane table, the majorant tables (``cells`` along each grid
+    medium's longest axis, None: chosen per medium by ``majorant.walk_cost``, or kept from
+    ``chosen``, the ``choices`` of an earlier build of the same scene's media; ``margin`` of slack
     on every cell keeps null collisions possible where the majorant is tight, which extinction
     gradients need) and ``scatters``: False only where every medium's albedo parameters are all 0
     (no medium vertex can occur; a medium without a readable albedo parameter counts as scattering)."""
 
-    def __init__(self, scene, cells, margin):
+    def __init__(self, scene, cells, margin, chosen=None):
         self.lanes = MediumLanes(scene_media(scene))
         entries = []
-        for m in self.lanes.media:
+        self.choices = [{} for _ in self.lanes.media] if chosen is None else chosen
+        for k, m in enumerate(self.lanes.media):
             box = mi.ScalarBoundingBox3f()
             for shape in scene.shapes():
                 if shape.interior_medium() is not None and shape.interior_medium().ptr == m.ptr:
@@ -54,7 +57,7 @@ class Media:
             bounded = box.valid()
             if not bounded:
                 box = mi.ScalarBoundingBox3f(scene.bbox())
-            bbox, res, grid, low, high = medium_grid(scene, m, cells, box)
+            bbox, res, grid, low, high = medium_grid(scene, m, cells, box, SHADOW_RESIDUAL, self.choices[k])
             if bbox is None and bounded:   # homogeneous inside boundary shapes: clip to them
                 bbox = mi.ScalarBoundingBox3f(box.min - 1e-4 * box.extents(), box.max + 1e-4 * box.extents())
             homogeneous = m.is_homogeneous()

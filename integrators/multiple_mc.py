@@ -39,7 +39,9 @@ class MultipleMCIntegrator(RBIntegrator):
        - Hide emitters seen directly from the sensor (Default: false)
      * - majorant_resolution
        - |int|
-       - Majorant cells along the longest axis of each grid medium (Default: 16)
+       - Majorant cells along the longest axis of each grid medium (Default: chosen per
+         medium among 1, 2, 4, ..., 64 by the expected work of a walk: cell steps plus
+         tentative collisions, ``majorant.walk_cost``)
      * - majorant_margin
        - |float|
        - Relative slack on every majorant cell: keeps null collisions possible where the
@@ -59,7 +61,8 @@ class MultipleMCIntegrator(RBIntegrator):
     inside media), nested media, and the ``dvr`` medium's emission g = C·tau. Per vertex:
 
     * **free flight** by delta tracking against a majorant grid mu >= max_channel tau,
-      walked by 3D-DDA (sparse media cost what their occupied cells cost); RGB extinction
+      walked by 3D-DDA (sparse media cost what their occupied cells cost; the resolution
+      that makes a walk cheapest, one cell where the bound is as tight without cells); RGB extinction
       by history-aware spectral tracking (one grey majorant; see ``integrators.mc_tracking``);
       in a grid medium that only absorbs (albedo and emission 0), the transmittance to the
       surface by the shadow rays' residual ratio tracking (exact for a constant volume);
@@ -115,23 +118,26 @@ class MultipleMCIntegrator(RBIntegrator):
         read_number(props, NAME, "rr_depth", 5, int, lo=1)
         super().__init__(props)
         self.max_depth = UNBOUNDED if max_depth == -1 else max_depth
-        self.majorant_resolution = int(read_number(props, NAME, "majorant_resolution", 16, int, lo=1))
+        self.majorant_resolution = (int(read_number(props, NAME, "majorant_resolution", 1, int, lo=1))
+                                    if "majorant_resolution" in props else None)
         self.majorant_margin = read_number(props, NAME, "majorant_margin", 0.05, lo=0)
         self.nee_samples = int(read_number(props, NAME, "nee_samples", 0, int, lo=0))
         self._cache = {}
         self._sensor_medium = None
 
     def to_string(self):
-        return ("MultipleMCIntegrator[max_depth = %d, rr_depth = %d, majorant_resolution = %d, nee_samples = %d]"
+        return ("MultipleMCIntegrator[max_depth = %d, rr_depth = %d, majorant_resolution = %s, nee_samples = %d]"
                 % (self.max_depth if self.max_depth != UNBOUNDED else -1, self.rr_depth,
-                   self.majorant_resolution, self.nee_samples))
+                   self.majorant_resolution or "auto", self.nee_samples))
 
     def prepare_media(self, scene):
         key = parameter_state(scene_media(scene))
         hit = self._cache.get(id(scene))
         if hit is None or hit[0] != key:
             bounds = null_boundaries(scene)
-            M = Media(scene, self.majorant_resolution, self.majorant_margin)
+            # an automatic majorant resolution is chosen at the first build and kept
+            M = Media(scene, self.majorant_resolution, self.majorant_margin,
+                      None if hit is None else hit[1].choices)
             sealed = sealed_media(scene, M.lanes.media)
             hit = (key, M, [b[0] for b in bounds], [b[1] for b in bounds], emitters_in_media(scene),
                    mi.Bool([False] + sealed) if any(sealed) else None)
