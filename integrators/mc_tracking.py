@@ -7,10 +7,15 @@ Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majora
   with history-aware spectral tracking for RGB extinction
   (one grey majorant mu >= max_channel tau):
   at every tentative collision the emission C·tau/mu is scored, then a real or a
-  null collision is chosen with P_r = mean(beta·tau)/mean(beta·mu), P_n = 1 - P_r
-  (volpath's scheme; a real collision scatters with the weight sigma_s/(mu·P_r), the
-  albedo for grey tau), so the mean of the RGB throughput beta never grows and no
-  channel can blow up (Mitsuba issue #1846). Where the albedo is 0 (all channels) a
+  null collision is chosen with P_r = mean(q·beta·tau)/mean(q·beta·mu), P_n = 1 - P_r
+  (volpath's scheme with channel weights q; a real collision scatters with the weight
+  sigma_s/(mu·P_r), the albedo for grey tau), so the q-weighted mean of the RGB throughput
+  beta never grows and no channel can blow up (Mitsuba issue #1846). q is the square of the
+  light's colour (``Media.weights``): a channel's share of the image's variance goes as its
+  radiance squared, so the channels that carry the light stay nearest to analog tracking
+  (``hetero_spectral_sigmat``, museum light (1, 0.81, 0.71): per-sample variance 2.91e-2 ->
+  2.30e-2 against q = 1, 256 spp x 4 seeds). In a homogeneous RGB medium the channel of the
+  exact flight is drawn by the same q·beta. Where the albedo is 0 (all channels) a
   path cannot scatter: there P_r = 0 and the null weight sigma_n/mu is ratio tracking,
   a smooth estimator of the transmittance; in a grid medium that only absorbs (every albedo and
   emission parameter 0) the flight is the shadow rays' residual ratio tracking instead, without
@@ -33,8 +38,10 @@ import numpy as np
 
 from .majorant import MajorantTables, medium_grid, dda_clip, dda_start, dda_majorant, dda_advance
 from .media import MediumLanes, scene_media
+from .surfaces import light_colour
 
 SHADOW_RESIDUAL = 2.0   # shadow rays' tentative-collision rate, in units of the cell's max_k (mu_k - c_k)
+LIGHT_FLOOR = 0.05      # the smallest channel weight of the flights' choices, relative to the largest
 
 
 class Media:
@@ -42,8 +49,12 @@ class Media:
     medium's longest axis, None: chosen per medium by ``majorant.walk_cost``, or kept from
     ``chosen``, the ``choices`` of an earlier build of the same scene's media; ``margin`` of slack
     on every cell keeps null collisions possible where the majorant is tight, which extinction
-    gradients need) and ``scatters``: False only where every medium's albedo parameters are all 0
-    (no medium vertex can occur; a medium without a readable albedo parameter counts as scattering)."""
+    gradients need), ``scatters``: False only where every medium's albedo parameters are all 0
+    (no medium vertex can occur; a medium without a readable albedo parameter counts as scattering),
+    and ``weights``: per colour channel, the square of the light reaching the media
+    (``surfaces.light_colour``, floored at ``LIGHT_FLOOR``; ones where a medium emits), which weigh the
+    throughput in the flights' channel and collision choices: a channel's share of an image's
+    variance goes as its radiance squared."""
 
     def __init__(self, scene, cells, margin, chosen=None):
         self.lanes = MediumLanes(scene_media(scene))
@@ -69,6 +80,14 @@ class Media:
         absorbing = [not m.is_homogeneous() and not s and not _may_emit(m) for m, s in zip(self.lanes.media, scatters)]
         self.absorbing = mi.Bool([False] + absorbing)
         self.any_absorbing = any(absorbing)
+        boxes = mi.ScalarBoundingBox3f()
+        for e in entries:
+            if e[0] is not None:
+                boxes.expand(e[0])
+        emits = any(_may_emit(m) for m in self.lanes.media)
+        colour = np.ones(dr.size_v(mi.Spectrum)) if emits or not self.scatters else \
+            light_colour(scene, boxes if boxes.valid() else mi.ScalarBoundingBox3f(scene.bbox()))
+        self.weights = [float(w) for w in np.maximum(colour, LIGHT_FLOOR) ** 2]
 
     def phase(self, med):
         """Each lane's phase function (``PhaseFunctionPtr``)."""
@@ -113,10 +132,10 @@ def _channel_mean(q, x):
     return dr.sum(q * x)
 
 
-def channel_probabilities(beta):
-    """Probability of each channel for a homogeneous medium's free flight: beta_c / sum(beta)
-    (history-aware, volpathmis' spectral MIS; uniform where beta is 0)."""
-    b = dr.detach(mi.Spectrum(beta))
+def channel_probabilities(beta, weights):
+    """Probability of each channel for a homogeneous medium's free flight: q_c·beta_c / sum(q·beta)
+    with the channel ``weights`` q (history-aware, volpathmis' spectral MIS; uniform where beta is 0)."""
+    b = dr.detach(mi.Spectrum(beta)) * mi.Spectrum(weights)
     total = dr.sum(b)
     return dr.select(total > 0, b / dr.select(total > 0, total, 1.0), 1.0 / dr.size_v(mi.Spectrum))
 
@@ -137,7 +156,7 @@ def exact_distance(M, sampler, o, d, med, beta, active):
             sigma_t, _, _ = M.lanes.properties(med, o + d * t0, exact)
         mu = sigma_t[0]
         if tab.chromatic:
-            q = channel_probabilities(beta)
+            q = channel_probabilities(beta, M.weights)
             u, cdf = sampler.next_1d(exact), mi.Float(0.0)
             for c in range(1, dr.size_v(mi.Spectrum)):
                 cdf += q[c - 1]
@@ -161,7 +180,7 @@ def _exact_flight(M, o, d, t0, t_col, t1, med, beta, L, δL, active, mode):
         col = active & (t_col < t1)
         s = dr.select(col, t_col, t1) - t0
         ratio = dr.select(col, sigma_t, 1.0) * dr.exp(-sigma_t * s)
-        pdf = dr.detach(_channel_mean(channel_probabilities(beta), ratio) if M.tables.chromatic else ratio[0])
+        pdf = dr.detach(_channel_mean(channel_probabilities(beta, M.weights), ratio) if M.tables.chromatic else ratio[0])
         ratio = ratio / dr.select(pdf > 0, pdf, 1.0)
         contrib = dr.select(col, beta * emission * ratio, 0.0)
         w = dr.select(col, albedo, 1.0) * ratio
@@ -225,7 +244,7 @@ def free_flight(M, sampler, o, d, t_max, med, beta, L, δL, active, mode, flight
                 sigma_s = albedo * sigma_t
                 sigma_n = maj - sigma_t
                 sigma_r = dr.select(dr.any(albedo > 0), sigma_t, 0.0)
-                b = dr.detach(beta)
+                b = dr.detach(beta) * mi.Spectrum(M.weights)
                 den = dr.detach(dr.mean(b * (sigma_r + sigma_n)))
                 p_s = dr.detach(dr.mean(b * sigma_r)) / dr.select(den > 0, den, 1.0)
                 u = sampler.next_1d(col)

@@ -63,12 +63,13 @@ class MultipleMCIntegrator(RBIntegrator):
     * **free flight** by delta tracking against a majorant grid mu >= max_channel tau,
       walked by 3D-DDA (sparse media cost what their occupied cells cost; the resolution
       that makes a walk cheapest, one cell where the bound is as tight without cells); RGB extinction
-      by history-aware spectral tracking (one grey majorant; see ``integrators.mc_tracking``);
+      by history-aware spectral tracking (one grey majorant, the throughput weighted by the
+      square of the light's colour; see ``integrators.mc_tracking``);
       in a grid medium that only absorbs (albedo and emission 0), the transmittance to the
       surface by the shadow rays' residual ratio tracking (exact for a constant volume);
       a medium whose sigma_t is not a grid has one cell of Mitsuba's majorant; in a
       homogeneous medium the flight is sampled exactly before the scene is intersected
-      (RGB tau: one channel, chosen by the throughput's share, and the MIS pdf over the
+      (RGB tau: one channel, chosen by the weighted throughput's share, and the MIS pdf over the
       channels, as volpathmis), and the intersection stops at it (volpath's ``ray.maxt``);
       a boundary between vacuum and a medium with a null lobe and no smooth one (a pure null
       surface, a thin dielectric; no emitter) costs no loop iteration of its own where the ray

@@ -169,6 +169,22 @@ def test_homogeneous_rgb_vs_volpathmis(nee_samples):
     assert np.abs(z_tests(ours, ref)).max() < Z_CRIT
 
 
+def test_coloured_light_weighs_the_channel_choices():
+    """Under a sky of colour (1, 0.3, 0.02) (the only emitter: every emitter sample's L_e/p is that
+    colour times 4π) the flights' channel weights are the light's colour squared, floored at
+    LIGHT_FLOOR (0.02 -> 0.05); the RGB-extinction grid rendered with them matches volpathmis
+    (z-tests of the image and tile means at Z_CRIT, the suite's per-test false-failure rate)."""
+    from integrators.mc_tracking import LIGHT_FLOOR, Media
+    rng = np.random.default_rng(11)
+    sigma = rng.uniform(0.2, 3.0, (4, 4, 4, 3)).astype(np.float32)
+    sky = {"type": "rgb", "value": [1.0, 0.3, 0.02]}
+    scene = mc_scene(hetero_medium(sigma, 0.9, 0.3), sky=sky, sun=0.0)
+    assert np.allclose(Media(scene, None, 0.05).weights, [1.0, 0.09, LIGHT_FLOOR ** 2], rtol=1e-5)
+    ours = mc_batches(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1}), 32, 4, 700)
+    ref = mc_batches(scene, mi.load_dict({"type": "volpathmis", "max_depth": -1}), 64, 4, 800)
+    assert np.abs(z_tests(ours, ref)).max() < Z_CRIT
+
+
 def test_stability_dense_conservative():
     """albedo 1, tau = 200 across: finishes (Russian roulette), no NaN, bounded by the sky."""
     scene = mc_scene({"type": "homogeneous", "sigma_t": 100.0, "albedo": 1.0}, size=8, sky=1.0, sun=0.0)
