@@ -128,8 +128,9 @@ def _volume_range(medium, params, bbox):
 
 
 AUTO_CELLS = (1, 2, 4, 8, 16, 32, 64)   # the resolutions an automatic majorant grid chooses from
-LOOKUP_COST = 1.5   # a tentative collision (a medium lookup) in DDA cell steps: least squares over
-                    # the walk times of benchmarks/majorant_cells.py gave 1-1.4 for free flights
+LOOKUP_COST = 1.5   # a tentative collision (a medium lookup) in DDA cell steps: fits of walk times
+                    # at 1-64 cells gave 1.0-1.4; at 1.5 the chosen walks take 1.00-1.19x the fastest
+                    # resolution's on five scenes (benchmarks/majorant_cells.py)
 
 
 def medium_grid(scene, medium, cells, boundary_bbox, residual, memo=None):
