@@ -77,15 +77,15 @@ class Media:
         self.tables = MajorantTables(entries)
         scatters = [_may_scatter(m) for m in self.lanes.media]   # reads the albedo parameters once
         self.scatters = any(scatters)
-        absorbing = [not m.is_homogeneous() and not s and not _may_emit(m) for m, s in zip(self.lanes.media, scatters)]
+        emits = [_may_emit(m) for m in self.lanes.media]
+        absorbing = [not m.is_homogeneous() and not s and not e for m, s, e in zip(self.lanes.media, scatters, emits)]
         self.absorbing = mi.Bool([False] + absorbing)
         self.any_absorbing = any(absorbing)
         boxes = mi.ScalarBoundingBox3f()
         for e in entries:
             if e[0] is not None:
                 boxes.expand(e[0])
-        emits = any(_may_emit(m) for m in self.lanes.media)
-        colour = np.ones(dr.size_v(mi.Spectrum)) if emits or not self.scatters else \
+        colour = np.ones(dr.size_v(mi.Spectrum)) if any(emits) or not self.scatters else \
             light_colour(scene, boxes if boxes.valid() else mi.ScalarBoundingBox3f(scene.bbox()))
         self.weights = [float(w) for w in np.maximum(colour, LIGHT_FLOOR) ** 2]
 
