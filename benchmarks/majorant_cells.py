@@ -33,7 +33,7 @@ def _scene(mi, name):
     return mi.load_file(str(suite.scene_path(name)), res=48)
 
 
-def _walks(dr, mi, M, n, rng):
+def _walks(mi, M, n, rng):
     """Uniform points of medium 1's box and uniform directions (numpy -> Dr.Jit)."""
     lo, ext = np.array(M.tables.bmin)[:, 1], np.array(M.tables.bext)[:, 1]
     p = lo + rng.random((n, 3)) * ext
@@ -58,7 +58,7 @@ def measure(name, n, rounds):
         res = tuple(int(v) for v in np.array(M.tables.res)[:, 1])
         if res not in seen:
             seen.add(res)
-            arms[res] = (cells, M) + _walks(dr, mi, M, n, rng)
+            arms[res] = (cells, M) + _walks(mi, M, n, rng)
     med = mi.UInt32(1) + dr.zeros(mi.UInt32, n)
     sampler = mi.load_dict({"type": "independent"})
     no_flight = (mi.Bool(False), mi.Float(dr.inf), mi.Float(dr.inf))

@@ -46,20 +46,22 @@ LIGHT_FLOOR = 0.05      # the smallest channel weight of the flights' choices, r
 
 class Media:
     """The media of a scene: the lane table, the majorant tables (``cells`` along each grid
-    medium's longest axis, None: chosen per medium by ``majorant.walk_cost``, or kept from
-    ``chosen``, the ``choices`` of an earlier build of the same scene's media; ``margin`` of slack
+    medium's longest axis, None: chosen per medium by ``majorant.walk_cost``; ``margin`` of slack
     on every cell keeps null collisions possible where the majorant is tight, which extinction
     gradients need), ``scatters``: False only where every medium's albedo parameters are all 0
     (no medium vertex can occur; a medium without a readable albedo parameter counts as scattering),
     and ``weights``: per colour channel, the square of the light reaching the media
-    (``surfaces.light_colour``, floored at ``LIGHT_FLOOR``; ones where a medium emits), which weigh the
-    throughput in the flights' channel and collision choices: a channel's share of an image's
-    variance goes as its radiance squared."""
+    (``surfaces.light_colour``, floored at ``LIGHT_FLOOR``; ones where a medium emits or none
+    scatters), which weigh the throughput in the flights' channel and collision choices: a
+    channel's share of an image's variance goes as its radiance squared. A rebuild after the media's
+    parameters changed takes ``previous`` (the Media it replaces): its resolution choices (per voxel
+    counts) and the light's colour, which depend on neither."""
 
-    def __init__(self, scene, cells, margin, chosen=None):
+    def __init__(self, scene, cells, margin, previous=None):
         self.lanes = MediumLanes(scene_media(scene))
         entries = []
-        self.choices = [{} for _ in self.lanes.media] if chosen is None else chosen
+        self.choices = [{} for _ in self.lanes.media] if previous is None else previous.choices
+        self.light = None if previous is None else previous.light
         for k, m in enumerate(self.lanes.media):
             box = mi.ScalarBoundingBox3f()
             for shape in scene.shapes():
@@ -81,12 +83,15 @@ class Media:
         absorbing = [not m.is_homogeneous() and not s and not e for m, s, e in zip(self.lanes.media, scatters, emits)]
         self.absorbing = mi.Bool([False] + absorbing)
         self.any_absorbing = any(absorbing)
-        boxes = mi.ScalarBoundingBox3f()
-        for e in entries:
-            if e[0] is not None:
-                boxes.expand(e[0])
-        colour = np.ones(dr.size_v(mi.Spectrum)) if any(emits) or not self.scatters else \
-            light_colour(scene, boxes if boxes.valid() else mi.ScalarBoundingBox3f(scene.bbox()))
+        colour = np.ones(dr.size_v(mi.Spectrum))
+        if self.scatters and not any(emits):
+            if self.light is None:
+                boxes = mi.ScalarBoundingBox3f()
+                for e in entries:
+                    if e[0] is not None:
+                        boxes.expand(e[0])
+                self.light = light_colour(scene, boxes if boxes.valid() else mi.ScalarBoundingBox3f(scene.bbox()))
+            colour = self.light
         self.weights = [float(w) for w in np.maximum(colour, LIGHT_FLOOR) ** 2]
 
     def phase(self, med):

@@ -134,15 +134,17 @@ class MultipleMCIntegrator(RBIntegrator):
     def prepare_media(self, scene):
         key = parameter_state(scene_media(scene))
         hit = self._cache.get(id(scene))
-        if hit is None or hit[0] != key:
+        if hit is None:
+            M = Media(scene, self.majorant_resolution, self.majorant_margin)
             bounds = null_boundaries(scene)
-            # an automatic majorant resolution is chosen at the first build and kept
-            M = Media(scene, self.majorant_resolution, self.majorant_margin,
-                      None if hit is None else hit[1].choices)
             sealed = sealed_media(scene, M.lanes.media)
             hit = (key, M, [b[0] for b in bounds], [b[1] for b in bounds], emitters_in_media(scene),
                    mi.Bool([False] + sealed) if any(sealed) else None)
-            self._cache[id(scene)] = hit
+        elif hit[0] != key:
+            # the media's parameters changed: the majorant tables are rebuilt (keeping the resolution
+            # choices and the light's colour); the shapes, BSDFs and emitters these analyses read did not
+            hit = (key, Media(scene, self.majorant_resolution, self.majorant_margin, hit[1])) + hit[2:]
+        self._cache[id(scene)] = hit
         return hit[1:]
 
     def sample_rays(self, scene, sensor, sampler):

@@ -268,13 +268,6 @@ def test_constant_rgb_volume_bounds_are_exact():
     assert np.allclose(np.array(tab.data)[1:], 2.5)
 
 
-def _grid_cube(sigma):
-    med = {"type": "heterogeneous", "albedo": 0.5,
-           "sigma_t": {"type": "gridvolume", "data": mi.TensorXf(sigma),
-                       "to_world": mi.ScalarTransform4f().translate([-1, -1, -1]).scale(2)}}
-    return mi.load_dict({"type": "scene", "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": med}})
-
-
 def test_automatic_majorant_resolution_follows_the_walk_work():
     """Without ``majorant_resolution`` each grid medium gets the resolution of least ``walk_cost``:
     one cell where the bounds are as tight without cells (RGB noise at the voxel scale: every cell
@@ -284,10 +277,10 @@ def test_automatic_majorant_resolution_follows_the_walk_work():
     from integrators.mc_tracking import Media
     from integrators.media import medium_bbox
     peaks = np.random.default_rng(5).uniform(0, 4, (16, 16, 16, 3)).astype(np.float32)
-    assert Media(_grid_cube(peaks), None, 0.05).tables.res.x[1] == 1
+    assert Media(mc_scene(hetero_medium(peaks, 0.5)), None, 0.05).tables.res.x[1] == 1
     sparse = np.zeros((16, 16, 16, 1), np.float32)
     sparse[:2, :2, :2] = 400.0                                # one dense corner
-    scene = _grid_cube(sparse)
+    scene = mc_scene(hetero_medium(sparse, 0.5))
     M = Media(scene, None, 0.05)
     medium = M.lanes.media[0]
     costs = {}
@@ -296,9 +289,12 @@ def test_automatic_majorant_resolution_follows_the_walk_work():
         costs[res] = walk_cost(bbox.extents(), res, grid, low, high, 2.0)
     chosen = tuple(int(v[1]) for v in (M.tables.res.x, M.tables.res.y, M.tables.res.z))
     assert chosen != (1, 1, 1) and costs[chosen] == min(costs.values()) < costs[(1, 1, 1)] / 4
-    kept = Media(_grid_cube(peaks), None, 0.05, chosen=[{(16, 16, 16): (4, 4, 4)}])
+    noisy = mc_scene(hetero_medium(peaks, 0.5))
+    earlier = Media(noisy, None, 0.05)
+    earlier.choices[0][(16, 16, 16)] = (4, 4, 4)
+    kept = Media(noisy, None, 0.05, earlier)
     assert kept.tables.res.x[1] == 4 and kept.choices == [{(16, 16, 16): (4, 4, 4)}]
-    assert Media(_grid_cube(peaks), 8, 0.05).tables.res.x[1] == 8
+    assert Media(mc_scene(hetero_medium(peaks, 0.5)), 8, 0.05).tables.res.x[1] == 8
 
 
 def test_params_and_registration():
