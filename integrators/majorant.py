@@ -14,6 +14,14 @@ whose channels peak in different places) walks 3x faster without cells, and a sp
 medium gets the ``AUTO_CELLS`` resolution where it is least unless the user fixes one
 (``benchmarks/majorant_cells.py`` times the walks at every resolution beside the choice).
 
+Where tau's channels differ (RGB extinction), the free flights' spectral tracking weighs channel k
+at a null collision by (mu - tau_k)/(mu - tau_q), tau_q the channel weights' mean of tau
+(``mc_tracking``): where the weighted channels reach the majorant, that ratio grows without bound
+for the others. The flights' majorant is therefore ``CHROMATIC_SLACK`` times the cell's largest
+spread between channels, max_k tau_k - min_k tau_k, above max_k tau_k, which bounds those weights
+by 1 + 1/CHROMATIC_SLACK; a grey medium's majorant is unchanged, and the shadow rays' residual
+rate (``channel_spread``) does not include it.
+
 Homogeneous media get one unbounded cell (no DDA steps) and are flagged, so that
 the trackers use closed forms there (exp(-tau·l); free flights sampled exactly).
 Tables of every medium of a scene are concatenated so that the traversal is
@@ -123,10 +131,15 @@ def _volume_range(medium, params, bbox):
         if any(k.endswith("sigma_t.value.value") for k in params.keys()):
             st, _, _ = optical_properties(medium, mi.Point3f(*map(float, bbox.center())), mi.Bool(True))
             st = np.minimum(np.array(st, np.float32).ravel(), hi).reshape(1, 1, 1, -1)
-            return grey, st, st
+            return grey + CHROMATIC_SLACK * float(st.max() - st.min()), st, st
     return grey, np.zeros((1, 1, 1), np.float32), grey
 
 
+CHROMATIC_SLACK = 1.0   # the flights' majorant above max_k tau_k, in channel spreads (module docstring):
+                        # null weights <= 2. Per-sample variance at 0 / 0.25 / 0.5 / 1 / 2 on
+                        # hetero_spectral_sigmat, side by side: 1.99 / 1.78 / 1.71 / 1.66 / 1.60e-2
+                        # for 1-5% more time; at 0 / 1 on three RGB test grids: 3.06 / 2.67e-2,
+                        # 1.77 / 1.53e-1, 1.59 / 1.17e-1 (equal-time ratio to volpathmis 2-10% lower)
 AUTO_CELLS = (1, 2, 4, 8, 16, 32, 64)   # the resolutions an automatic majorant grid chooses from
 LOOKUP_COST = 1.5   # a tentative collision (a medium lookup) in DDA cell steps: fits of walk times
                     # at 1-64 cells gave 1.0-1.4; at 1.5 the chosen walks take 1.00-1.19x the fastest
@@ -151,7 +164,8 @@ def medium_grid(scene, medium, cells, boundary_bbox, residual, memo=None):
             grid = np.asarray(medium.majorant_grid(res), np.float32)
             low = (np.asarray(medium.minorant_grid(res), np.float32) if hasattr(medium, "minorant_grid")
                    else np.zeros_like(grid))
-            return grid, low, grid
+            spread = np.asarray(medium.channel_range_grid(res), np.float32)
+            return grid + CHROMATIC_SLACK * spread, low, grid
         return (bbox,) + _cheapest(bbox, medium.resolution(), cells, bounds, residual, memo)
     params = mi.traverse(medium)
     key = next((k for k in params.keys() if k.endswith("sigma_t.data")), None)
@@ -163,15 +177,18 @@ def medium_grid(scene, medium, cells, boundary_bbox, residual, memo=None):
         return (bbox, (1, 1, 1)) + _volume_range(medium, params, bbox)
     data = np.array(params[key]) * float(params["scale"]) if "scale" in params else np.array(params[key])
 
+    spread = data.max(axis=3) - data.min(axis=3) if data.ndim == 4 else np.zeros(data.shape[:3], np.float32)
+
     def bounds(res):
-        return block_max(data, res), block_max(data, res, np.min, channels=True), block_max(data, res, channels=True)
+        return (block_max(data, res) + CHROMATIC_SLACK * block_max(spread, res),
+                block_max(data, res, np.min, channels=True), block_max(data, res, channels=True))
     res, grid, low, high = _cheapest(bbox, data.shape[2::-1], cells, bounds, residual, memo)
     if not _verify(medium, bbox, res, grid, low):
         warnings.warn("dvr_multiple_mc: medium %r: sampled extinction exceeds the block bounds "
                       "(rotated volume?); using one global majorant" % medium.id())
         res = (1, 1, 1)
-        grid, low = np.full((1, 1, 1), float(data.max()) * 1.01, np.float32), np.zeros((1, 1, 1), np.float32)
-        high = grid
+        high = np.full((1, 1, 1), float(data.max()) * 1.01, np.float32)
+        grid, low = high + CHROMATIC_SLACK * float(spread.max()), np.zeros((1, 1, 1), np.float32)
     return bbox, res, grid, low, high
 
 

@@ -5,11 +5,13 @@ Both walk the majorant grid of the lane's medium by 3D-DDA (``integrators.majora
 * ``free_flight``: delta tracking to the next real scattering (exact sampling in a
   homogeneous medium: ``exact_distance``, spectral MIS over the channels for RGB tau),
   with history-aware spectral tracking for RGB extinction
-  (one grey majorant mu >= max_channel tau):
+  (one grey majorant mu >= max_channel tau, ``majorant.CHROMATIC_SLACK`` spreads between the
+  channels above it):
   at every tentative collision the emission C·tau/mu is scored, then a real or a
   null collision is chosen with P_r = mean(q·beta·tau)/mean(q·beta·mu), P_n = 1 - P_r
   (volpath's scheme with channel weights q; a real collision scatters with the weight
-  sigma_s/(mu·P_r), the albedo for grey tau), so the q-weighted mean of the RGB throughput
+  sigma_s/(mu·P_r), the albedo for grey tau; a null one with sigma_n/(mu·P_n) =
+  (mu - tau_k)/(mu - tau_q), tau_q the q·beta-weighted mean, which the slack keeps <= 2), so the q-weighted mean of the RGB throughput
   beta never grows and no channel can blow up (Mitsuba issue #1846). q is the squared colour of
   the radiance leaving the media (``Media.weights``, ``integrators.mc_pilot``): a channel's share
   of the image's variance goes as its radiance squared, so the channels that carry the light stay

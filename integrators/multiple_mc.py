@@ -64,9 +64,12 @@ class MultipleMCIntegrator(RBIntegrator):
     * **free flight** by delta tracking against a majorant grid mu >= max_channel tau,
       walked by 3D-DDA (sparse media cost what their occupied cells cost; the resolution
       that makes a walk cheapest, one cell where the bound is as tight without cells); RGB extinction
-      by history-aware spectral tracking (one grey majorant, the throughput weighted by the
+      by history-aware spectral tracking (one grey majorant, raised above the largest channel by
+      the cell's spread between channels so that no null collision weighs a channel by more than 2,
+      and the throughput weighted by the
       squared colour of the radiance leaving the media, which a pilot of 4096 of its own camera
-      paths measures once per scene; see ``integrators.mc_tracking`` and ``integrators.mc_pilot``);
+      paths measures once per scene; see ``integrators.mc_tracking``, ``integrators.majorant``
+      and ``integrators.mc_pilot``);
       in a grid medium that only absorbs (albedo and emission 0), the transmittance to the
       surface by the shadow rays' residual ratio tracking (exact for a constant volume);
       a medium whose sigma_t is not a grid has one cell of Mitsuba's majorant; in a

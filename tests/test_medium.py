@@ -143,12 +143,16 @@ def test_field_with_preset_and_xml_filename(tmp_path):
     assert "bucky" in str(m2)
 
 
-@pytest.mark.parametrize("form", ["grid1", "grid3", "field"])
+@pytest.mark.parametrize("form", ["grid1", "grid3", "field", "field3"])
 def test_majorant_grid_bounds_eval_optical(form):
+    """``majorant_grid`` bounds the largest channel of sigma_t in every block, and
+    ``channel_range_grid`` the spread between channels (0 for a grey sigma_t, tight at one block)."""
     z, y, x = np.meshgrid(*(np.linspace(-1, 1, n) for n in (11, 13, 9)), indexing="ij")
     f = np.exp(-2 * ((x - 0.3) ** 2 + y ** 2 + (z + 0.2) ** 2)) * (0.9 + 0.1 * RNG.random(x.shape))
-    if form == "field":
-        tf = TF([0, 0.3, 0.5, 0.8, 1], [0, 2, 0.1, 5, 0.5], 0.5, 0.0, (0, 1))   # non-monotonic
+    if form.startswith("field"):
+        tau = np.array([0, 2, 0.1, 5, 0.5])                                       # non-monotonic
+        tau = np.stack([tau, tau[::-1], 0.5 * tau], axis=1) if form == "field3" else tau
+        tf = TF([0, 0.3, 0.5, 0.8, 1], tau, 0.5, 0.0, (0, 1))
         m = mi.load_dict({"type": "dvr", "field": grid(f, ODD), "transfer_function": tf.dumps(), "scale": 1.3})
     else:
         s = (f[..., None] ** 4 * 3) * (RNG.random((1, 1, 1, 3)) if form == "grid3" else 1)
@@ -156,16 +160,21 @@ def test_majorant_grid_bounds_eval_optical(form):
     _, pd = points(m, 100000, margin=0)
     lo, ext = np.array(m.bbox().min), np.array(m.bbox().extents())
     p = np.stack([pd.x.numpy(), pd.y.numpy(), pd.z.numpy()], axis=1).astype(np.float64)
-    sig = cols(m.eval_optical(pd)[0]).max(axis=1)
+    sigma_t = cols(m.eval_optical(pd)[0])
+    sig, spread = sigma_t.max(axis=1), np.ptp(sigma_t, axis=1)
     glob = float(m.get_majorant(dr.zeros(mi.MediumInteraction3f, 1))[0][0])
     assert sig.max() <= glob * (1 + 1e-6)
     for res in (1, 3, (4, 5, 7), 16):
-        g = m.majorant_grid(res)
+        g, c = m.majorant_grid(res), m.channel_range_grid(res)
         r = np.array((res,) * 3 if np.isscalar(res) else res)
-        assert g.shape == tuple(r[::-1]) and g.dtype == np.float32
+        assert g.shape == c.shape == tuple(r[::-1]) and g.dtype == c.dtype == np.float32
         b = np.clip(np.floor((p - lo) / ext * r).astype(int), 0, r - 1)
         assert np.all(sig <= g[b[:, 2], b[:, 1], b[:, 0]])
+        assert np.all(spread <= c[b[:, 2], b[:, 1], b[:, 0]] * (1 + 1e-5) + 1e-6)
         assert g.max() <= glob * 1.00001 and g.min() >= 0
+    chromatic = form in ("grid3", "field3")
+    assert (m.channel_range_grid(1).max() > 0) == chromatic
+    assert m.channel_range_grid(1).max() <= 1.1 * spread.max() + 1e-6
     # the blocks are informative: at 16^3 most are well below the global maximum
     assert np.median(m.majorant_grid(16)) < 0.9 * g.max()
 

@@ -278,15 +278,41 @@ def test_block_max_is_conservative():
 
 def test_constant_rgb_volume_bounds_are_exact():
     """A heterogeneous medium whose sigma_t is a constant RGB volume: each channel's minorant and
-    majorant are its value (spread 0: the shadow rays' residual tracking is exact), the grey
-    majorant the largest channel."""
+    majorant are its value (spread 0: the shadow rays' residual tracking is exact), the flights'
+    majorant the largest channel plus ``CHROMATIC_SLACK`` times the spread between channels."""
+    from integrators.majorant import CHROMATIC_SLACK
     from integrators.mc_tracking import Media
     med = {"type": "heterogeneous", "albedo": 0.0,
            "sigma_t": {"type": "constvolume", "value": {"type": "rgb", "value": [2.5, 2.0, 1.5]}}}
     scene = mi.load_dict({"type": "scene", "cube": {"type": "cube", "bsdf": {"type": "null"}, "interior": med}})
     tab = Media(scene, 16, 0.0).tables
     assert np.allclose(np.array(tab.low)[3:], [2.5, 2.0, 1.5]) and np.array(tab.spread)[1] == 0
-    assert np.allclose(np.array(tab.data)[1:], 2.5)
+    assert np.allclose(np.array(tab.data)[1:], 2.5 + CHROMATIC_SLACK * 1.0)
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+def test_chromatic_flight_majorant_bounds_the_null_weights(channels):
+    """In every cell of an RGB grid the flights' majorant lies ``CHROMATIC_SLACK`` times the local
+    spread between channels above the largest channel, so that a null collision weighs no channel
+    by more than (mu - tau_min)/(mu - tau_max) <= 1 + 1/CHROMATIC_SLACK; a grey grid's majorant is
+    its block maximum (and the shadow rays' spread, of both, excludes the slack)."""
+    from integrators.majorant import CHROMATIC_SLACK, block_max
+    from integrators.mc_tracking import Media
+    from integrators.media import optical_properties
+    sigma = np.random.default_rng(3).uniform(0.1, 4.0, (8, 8, 8, channels)).astype(np.float32)
+    M = Media(mc_scene(hetero_medium(sigma, 0.9)), 4, 0.0)
+    mu = np.array(M.tables.data)[1:].reshape(4, 4, 4)
+    u = np.random.default_rng(4).random((20000, 3))
+    with dr.suspend_grad():
+        st, _, _ = optical_properties(M.lanes.media[0], mi.Point3f(*(u * 2 - 1).T.astype(np.float32)), mi.Bool(True))
+    st = np.array(st).reshape(dr.size_v(mi.Spectrum), -1)
+    cell = np.minimum((u * 4).astype(int), 3)
+    m = mu[cell[:, 2], cell[:, 1], cell[:, 0]]
+    if channels == 1:
+        assert np.allclose(mu, block_max(sigma, (4, 4, 4)))
+    else:
+        assert np.all((m - st.max(axis=0)) / np.ptp(st, axis=0) >= CHROMATIC_SLACK * (1 - 1e-4))
+        assert np.all(np.array(M.tables.spread)[1:] <= block_max(sigma, (4, 4, 4)).ravel() + 1e-6)
 
 
 def test_automatic_majorant_resolution_follows_the_walk_work():

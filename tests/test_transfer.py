@@ -126,6 +126,20 @@ def test_max_over_is_exact():
     assert m.shape == (300, 3)
 
 
+def test_channel_range_over_is_exact():
+    """The largest spread between tau's channels over field intervals: the maximum over a dense
+    sampling of each interval and the control points inside it."""
+    tf = random_tf(9, seed=8)
+    lo = RNG.uniform(-100, 1100, 300)
+    hi = lo + RNG.uniform(0, 400, 300)
+    m = tf.channel_range_over(lo, hi)
+    for i in range(0, 300, 7):
+        pts = np.concatenate([np.linspace(lo[i], hi[i], 2001), tf.x[(tf.x > lo[i]) & (tf.x < hi[i])]])
+        np.testing.assert_allclose(m[i], np.ptp(tf.eval_numpy(pts)[0], axis=1).max(), rtol=1e-9, atol=1e-12)
+    assert m.shape == (300,) and m.max() > 1
+    assert np.all(TF([0, 1], [2, 3], 0.5, 0.0, (0, 1)).channel_range_over(lo, hi) == 0)   # grey tau
+
+
 def test_json_round_trip_and_atomic_write(tmp_path):
     tf = random_tf(7, seed=2)
     path = tmp_path / "tf.json"

@@ -245,6 +245,20 @@ class TransferFunction:
             m = np.where(inside, np.maximum(m, tk), m)
         return m
 
+    def channel_range_over(self, fmin, fmax):
+        """Exact maximum of tau's spread between its channels, max_k tau_k - min_k tau_k, over field
+        intervals [fmin, fmax] (numpy, broadcast) -> [...]. Between control points every tau_k is
+        linear, so the spread (a convex maximum minus a concave minimum) is convex there and peaks
+        at an interval's end or at a control point inside it."""
+        fmin = np.asarray(fmin, dtype=np.float64)
+        fmax = np.asarray(fmax, dtype=np.float64)
+        tau = np.asarray(self.values()["tau"], np.float64)
+        spread = lambda t: np.max(t, axis=-1) - np.min(t, axis=-1)
+        m = np.maximum(spread(self.eval_numpy(fmin)[0]), spread(self.eval_numpy(fmax)[0]))
+        for xk, sk in zip(self.x, spread(tau)):
+            m = np.where((fmin < xk) & (xk < fmax), np.maximum(m, sk), m)
+        return m
+
     def rescaled(self, field_range):
         """A copy whose positions are mapped linearly from self.field_range onto ``field_range``."""
         lo, hi = self.field_range

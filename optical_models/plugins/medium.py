@@ -334,20 +334,42 @@ class DVRMedium(mi.Medium):
         TransferFunction.max_over of their field range widened by FIELD_PAD (field form), times
         scale and MAJORANT_MARGIN (float32 rounding of the interpolation).
         """
-        rx, ry, rz = (resolution,) * 3 if np.isscalar(resolution) else tuple(resolution)
-        scale = float(dr.detach(self._scale)[0])
+        blocks = _blocks(resolution)
         if self._field is not None:
-            f = _grid_data(self._field, "field", self._where).numpy().reshape(self._res[::-1])
-            fmin, fmax = _block_reduce(f, (rz, ry, rx), np.min), _block_reduce(f, (rz, ry, rx), np.max)
-            pad = FIELD_PAD * float(np.abs(f).max())
-            m = np.max(self.transfer_function.max_over(fmin - pad, fmax + pad), axis=-1)
+            m = np.max(self.transfer_function.max_over(*self._field_ranges(blocks)), axis=-1)
         elif "sigma_t" in self._grids:
-            s = _grid_data(self._grids["sigma_t"], "sigma_t", self._where).numpy()
-            s = s.reshape(self._res[::-1] + (-1,)).max(axis=-1)
-            m = _block_reduce(s, (rz, ry, rx), np.max)
+            m = _block_reduce(self._sigma_t_voxels().max(axis=-1), blocks, np.max)
         else:
-            m = np.full((rz, ry, rx), float(np.max(self._consts["sigma_t"].numpy())))
-        return (m * scale * MAJORANT_MARGIN).astype(np.float32)
+            m = np.full(blocks, float(np.max(self._consts["sigma_t"].numpy())))
+        return (m * self._scale_value() * MAJORANT_MARGIN).astype(np.float32)
+
+    def channel_range_grid(self, resolution):
+        """Per-block maxima of sigma_t's spread between its channels, max_k - min_k (0 where sigma_t is
+        grey), float32 [rz, ry, rx], blocks as ``majorant_grid``: over the voxels (a trilinear lookup's
+        spread is at most its voxels' largest) or TransferFunction.channel_range_over (field form)."""
+        blocks = _blocks(resolution)
+        if self._field is not None:
+            m = self.transfer_function.channel_range_over(*self._field_ranges(blocks))
+        elif "sigma_t" in self._grids:
+            s = self._sigma_t_voxels()
+            m = _block_reduce(s.max(axis=-1) - s.min(axis=-1), blocks, np.max)
+        else:
+            c = self._consts["sigma_t"].numpy()
+            m = np.full(blocks, float(np.max(c) - np.min(c)))
+        return (m * self._scale_value()).astype(np.float32)
+
+    def _scale_value(self):
+        return float(dr.detach(self._scale)[0])
+
+    def _sigma_t_voxels(self):
+        """The sigma_t grid as numpy [z, y, x, C]."""
+        return _grid_data(self._grids["sigma_t"], "sigma_t", self._where).numpy().reshape(self._res[::-1] + (-1,))
+
+    def _field_ranges(self, blocks):
+        """(fmin, fmax) of the field per block, widened by FIELD_PAD · max|f|."""
+        f = _grid_data(self._field, "field", self._where).numpy().reshape(self._res[::-1])
+        pad = FIELD_PAD * float(np.abs(f).max())
+        return _block_reduce(f, blocks, np.min) - pad, _block_reduce(f, blocks, np.max) + pad
 
     # ------------------------------------------------------------------ Mitsuba interface
     def get_majorant(self, mei, active=True):
@@ -383,6 +405,12 @@ class DVRMedium(mi.Medium):
         form = ("field %s + %r" % (self._res, self.transfer_function) if self._field is not None else
                 "grids %s of %s" % (self._res, ", ".join(sorted(self._grids)) or "constants"))
         return "DVRMedium[%s, bbox=%s, scale=%s]" % (form, _box(self._bbox), self._scale)
+
+
+def _blocks(resolution):
+    """(bz, by, bx) blocks of an int or (rx, ry, rz) resolution."""
+    rx, ry, rz = (resolution,) * 3 if np.isscalar(resolution) else tuple(resolution)
+    return rz, ry, rx
 
 
 def _block_reduce(a, blocks, op):
