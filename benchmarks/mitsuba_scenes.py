@@ -31,6 +31,7 @@ Every scene runs in its own subprocess (the JIT hang of Mitsuba #1533).
 
 Run:  .venv/bin/python -m benchmarks.mitsuba_scenes [--budget 1.5] [--seeds 4] [--rounds 1] [--res 48] [NAMES...]
 Writes benchmarks/results/mitsuba_scenes.json and benchmarks/charts/mitsuba_scenes.png.
+``[NAMES...] --pool A.json B.json ...`` prints the rounds of several runs pooled per scene (``pool``).
 """
 import argparse
 import json
@@ -46,7 +47,9 @@ ROOT = HERE.parent
 OURS = "dvr_multiple_mc"
 SPP_CAL = 8
 CALIBRATIONS = 3
-T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}  # Student t, 97.5%
+T975 = dict(enumerate([12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+                       2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+                       2.060, 2.056, 2.052, 2.048, 2.045], start=1))   # Student t, 97.5%, by degrees of freedom
 
 
 def _timed(mi, dr, scene, integrator, spp, seed):
@@ -140,8 +143,34 @@ def ratios(r):
             per = [_time_matched(x, y) for x, y in zip(o["rounds"], b["rounds"])]
             r["ratio_time_matched_rounds" + suffix] = per
             if len(per) > 1:
-                half = T975[len(per) - 1] * np.std(per, ddof=1) / np.sqrt(len(per))
-                r["ratio_time_matched_ci95" + suffix] = [float(np.mean(per) - half), float(np.mean(per) + half)]
+                r["ratio_time_matched_ci95" + suffix] = _ci95(per)
+
+
+def _ci95(per):
+    """The 95% Student-t interval of the mean of per-round ratios."""
+    half = T975[len(per) - 1] * np.std(per, ddof=1) / np.sqrt(len(per))
+    return [float(np.mean(per) - half), float(np.mean(per) + half)]
+
+
+def pool(paths, names=()):
+    """Print each scene's per-round time-matched ratios pooled over the results files ``paths`` (runs
+    whose estimator is the same on that scene: the caller says which): the mean and its 95% interval.
+    Writes nothing."""
+    runs = []
+    for p in paths:
+        try:
+            runs.append(json.loads(pathlib.Path(p).read_text()))
+        except (OSError, ValueError) as e:
+            print("%s: not a results file of this benchmark (%s)" % (p, e), file=sys.stderr)
+            raise SystemExit(2) from None
+    print("pooled: " + ", ".join("%s (%s)" % (p, r["run_metadata"]["git_commit"][:7]) for p, r in zip(paths, runs)))
+    for name in names or [r["scene"] for r in runs[0]["scenes"]]:
+        rows = [r for run in runs for r in run["scenes"] if r["scene"] == name and "error" not in r]
+        for suffix in ("", "_vs_volpathmis"):
+            per = [x for r in rows for x in r.get("ratio_time_matched_rounds" + suffix, [])]
+            if len(per) > 1:
+                print("%-38s %-16s %3d rounds  %.3f [%.3f, %.3f]" % (name, suffix[1:], len(per), np.mean(per),
+                                                                    *_ci95(per)))
 
 
 def _interval(r, suffix):
@@ -181,8 +210,13 @@ def main(argv=None):
     ap.add_argument("--res", type=int, default=48)
     ap.add_argument("--rounds", type=int, default=1, choices=range(1, 11), metavar="1..10",
                     help="rounds of --seeds renders each, for an interval of the ratio (default 1)")
+    ap.add_argument("--pool", nargs="+", metavar="JSON",
+                    help="only print the rounds' ratios pooled over these results files, per scene")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.pool:
+        pool(args.pool, args.names)
+        return 0
     if args.one:
         print(json.dumps(measure(args.one, args.budget, args.seeds, args.res, args.rounds)))
         return 0

@@ -63,3 +63,21 @@ def test_bench_parser_and_bad_input(tmp_path):
     with pytest.raises(InputError, match="scene 'nope'"):
         scenes.scene_dict("nope", 8)
     assert not (tmp_path / "results").exists()
+
+
+def test_mitsuba_scenes_pools_rounds_over_runs(tmp_path, capsys):
+    """``benchmarks.mitsuba_scenes --pool``: the rounds' time-matched ratios of two results files pooled
+    per scene, mean and 95% Student-t interval computed by hand (0.4, 0.5, 0.6: mean 0.5, s 0.1,
+    t(2) = 4.303, half width 0.248); a file that is not a results file is one line and exit code 2."""
+    from benchmarks import mitsuba_scenes
+    def run(commit, per):
+        doc = {"run_metadata": {"git_commit": commit}, "scenes": [{"scene": "a", "ratio_time_matched_rounds": per}]}
+        path = tmp_path / (commit + ".json")
+        path.write_text(json.dumps(doc))
+        return str(path)
+    assert mitsuba_scenes.main(["--pool", run("aaaaaaa", [0.4, 0.5]), run("bbbbbbb", [0.6])]) == 0
+    line = capsys.readouterr().out.splitlines()[-1].split()
+    assert line[:3] == ["a", "3", "rounds"] and line[3:] == ["0.500", "[0.252,", "0.748]"], line
+    with pytest.raises(SystemExit) as e:
+        mitsuba_scenes.main(["--pool", str(tmp_path / "missing.json")])
+    assert e.value.code == 2 and "missing.json" in capsys.readouterr().err

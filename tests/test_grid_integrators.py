@@ -300,6 +300,21 @@ def test_stochastic_gather_is_the_trilinear_one_in_expectation():
     assert abs(t) < 4.5, (t, a.mean(), b.mean())
 
 
+def hg_cube_seen_by(sensor, origin=(0, 0, 4)):
+    """An HG cube (g = 0.5) under a sun, 24x24, seen by a ``sensor`` plugin from ``origin``."""
+    sensor_dict = {"type": sensor, "to_world": T().look_at(origin=list(origin), target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}}}
+    if sensor != "orthographic":
+        sensor_dict["fov"] = 40
+    if sensor == "thinlens":
+        sensor_dict.update(aperture_radius=0.05, focus_distance=4.0)
+    return mi.load_dict({"type": "scene", "sensor": sensor_dict,
+                         "box": {"type": "cube", "bsdf": {"type": "null"},
+                                 "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9,
+                                              "phase": {"type": "hg", "g": 0.5}}},
+                         "sun": {"type": "directional", "direction": [0.3, -1, -0.4], "irradiance": 2.0}})
+
+
 @pytest.mark.parametrize("sensor,baked,bound", [("perspective", True, 8e-3), ("orthographic", True, 1e-6),
                                                 ("thinlens", False, 0.0)])
 def test_view_baked_source_is_the_per_sample_one(sensor, baked, bound):
@@ -310,17 +325,7 @@ def test_view_baked_source_is_the_per_sample_one(sensor, baked, bound):
     own noise 0.04), against 0.044 with the view reversed and 0.027 with the sensor's origin twice
     as far: bound 8e-3. Orthographic: one ω for every ray, measured 0. A thin lens (an aperture)
     is not baked: the per-sample moments, the same image."""
-    sensor_dict = {"type": sensor, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}}}
-    if sensor != "orthographic":
-        sensor_dict["fov"] = 40
-    if sensor == "thinlens":
-        sensor_dict.update(aperture_radius=0.05, focus_distance=4.0)
-    scene = mi.load_dict({"type": "scene", "sensor": sensor_dict,
-                          "box": {"type": "cube", "bsdf": {"type": "null"},
-                                  "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9,
-                                               "phase": {"type": "hg", "g": 0.5}}},
-                          "sun": {"type": "directional", "direction": [0.3, -1, -0.4], "irradiance": 2.0}})
+    scene = hg_cube_seen_by(sensor)
     images = {}
     for view_baked in (True, False):
         integ = mi.load_dict({"type": "dvr_discrete_ordinates", "order": 4, "resolution": 8, "view_baked": view_baked})
@@ -328,3 +333,23 @@ def test_view_baked_source_is_the_per_sample_one(sensor, baked, bound):
         assert (integ._gather.baked is not None) == (baked and view_baked), (sensor, view_baked)
     assert images[False].max() > 0
     assert rel_err(images[True], images[False]) <= bound, (sensor, rel_err(images[True], images[False]))
+
+
+def test_view_baked_source_follows_a_moved_sensor():
+    """The baked view is kept while the sensor's parameters are unchanged, and baked again when its
+    ``to_world`` is set: the cube of test_view_baked_source_is_the_per_sample_one seen from (0, 0, 4),
+    then by the same integrator after the sensor moves to (4, 0, 0), against a fresh integrator's
+    render of a scene loaded with the sensor at (4, 0, 0). Deterministic (same seed, same solve):
+    equal to 1e-6. Measured: 0; the view kept from (0, 0, 4) (the memo keyed by the sensor alone)
+    gave a relative L2 of 0.27."""
+    def s4():
+        return mi.load_dict({"type": "dvr_discrete_ordinates", "order": 4, "resolution": 8})
+    integ, scene = s4(), hg_cube_seen_by("perspective")
+    mi.render(scene, integrator=integ, spp=4, seed=1)
+    params = mi.traverse(scene)
+    params["sensor.to_world"] = T().look_at(origin=[4, 0, 0], target=[0, 0, 0], up=[0, 1, 0])
+    params.update()
+    moved = np.array(mi.render(scene, integrator=integ, spp=4, seed=1))
+    fresh = np.array(mi.render(hg_cube_seen_by("perspective", (4, 0, 0)), integrator=s4(), spp=4, seed=1))
+    assert fresh.max() > 0
+    assert rel_err(moved, fresh) <= 1e-6, rel_err(moved, fresh)
