@@ -115,29 +115,29 @@ def test_gradient_wrt_control_values_matches_central_differences():
         assert np.abs(fd).max() > 0.1
 
 
-def test_max_over_is_exact():
+def _dense_max(values):      # per channel over the points: [N, C] -> [C]
+    return values.max(axis=0)
+
+
+def _dense_spread(values):   # the largest spread between the channels over the points: [N, C] -> ()
+    return np.ptp(values, axis=1).max()
+
+
+@pytest.mark.parametrize("method,dense,shape,rtol,atol", [("max_over", _dense_max, (300, 3), 1e-12, 0),
+                                                          ("channel_range_over", _dense_spread, (300,), 1e-9, 1e-12)])
+def test_bounds_over_intervals_are_exact(method, dense, shape, rtol, atol):
+    """``max_over`` (each channel's maximum) and ``channel_range_over`` (the largest spread between
+    tau's channels) over field intervals: against a dense sampling of each interval plus the
+    control points inside it. A grey tau has no spread."""
     tf = random_tf(9, seed=8)
     lo = RNG.uniform(-100, 1100, 300)
     hi = lo + RNG.uniform(0, 400, 300)
-    m = tf.max_over(lo, hi)
+    m = getattr(tf, method)(lo, hi)
     for i in range(0, 300, 7):
         pts = np.concatenate([np.linspace(lo[i], hi[i], 2001), tf.x[(tf.x > lo[i]) & (tf.x < hi[i])]])
-        np.testing.assert_allclose(m[i], tf.eval_numpy(pts)[0].max(axis=0), rtol=1e-12, atol=0)
-    assert m.shape == (300, 3)
-
-
-def test_channel_range_over_is_exact():
-    """The largest spread between tau's channels over field intervals: the maximum over a dense
-    sampling of each interval and the control points inside it."""
-    tf = random_tf(9, seed=8)
-    lo = RNG.uniform(-100, 1100, 300)
-    hi = lo + RNG.uniform(0, 400, 300)
-    m = tf.channel_range_over(lo, hi)
-    for i in range(0, 300, 7):
-        pts = np.concatenate([np.linspace(lo[i], hi[i], 2001), tf.x[(tf.x > lo[i]) & (tf.x < hi[i])]])
-        np.testing.assert_allclose(m[i], np.ptp(tf.eval_numpy(pts)[0], axis=1).max(), rtol=1e-9, atol=1e-12)
-    assert m.shape == (300,) and m.max() > 1
-    assert np.all(TF([0, 1], [2, 3], 0.5, 0.0, (0, 1)).channel_range_over(lo, hi) == 0)   # grey tau
+        np.testing.assert_allclose(m[i], dense(tf.eval_numpy(pts)[0]), rtol=rtol, atol=atol)
+    assert m.shape == shape and m.max() > 1
+    assert np.all(TF([0, 1], [2, 3], 0.5, 0.0, (0, 1)).channel_range_over(lo, hi) == 0)
 
 
 def test_json_round_trip_and_atomic_write(tmp_path):
