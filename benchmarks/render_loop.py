@@ -4,7 +4,7 @@ unchanged against the view read back from the sensor at every render.
 A grid solver's gather bakes its source toward the camera (``GridScatter.look_from``); finding
 the camera's origin reads the sensor's transform back from the JIT, which waits for every kernel
 in flight, so the Python tracing of the next render cannot overlap the previous render's kernels.
-``grid_solvers._looking`` keeps the view while ``media.parameter_state([sensor])`` is unchanged.
+``grid_solvers._looking`` keeps the view while the sensor's transform holds the same JIT variables.
 Here N renders (seeds 0..N-1) are issued back to back and the clock stops after one
 ``dr.sync_thread()``; "read back" resets the kept view before each render, which is what every
 render did before. The two modes alternate within each round, after warm-up renders (the solve
@@ -52,7 +52,7 @@ def measure(spp, renders, rounds):
             t0 = time.perf_counter()
             for seed in range(renders):
                 if mode == "read back":
-                    integ._views = (None, None)
+                    integ._views = (None, None, None)
                 mi.render(scene, integrator=integ, spp=spp, seed=seed)
             dr.sync_thread()
             ms[mode].append((time.perf_counter() - t0) / renders * 1e3)

@@ -147,7 +147,7 @@ class GridSolverIntegrator(SingleScatter):
         self.stochastic = read_choice(props, n, "gather", "stochastic", ("stochastic", "trilinear")) == "stochastic"
         self.view_baked = read_bool(props, self.name, "view_baked", True)
         self.solution, self._state, self.radiance, self._grey = None, None, None, False
-        self._view, self._gather, self._views = None, None, (None, None)
+        self._view, self._gather, self._views = None, None, (None, None, None)
 
     orders, default_order, methods = (), None, ()
 
@@ -266,14 +266,15 @@ class GridSolverIntegrator(SingleScatter):
     def _looking(self, scene, sensor):
         """While a render of ``sensor`` runs: its view for the baked source (``GridScatter.look_from``)
         where its camera rays share an origin or a direction and no surface turns them. The view is
-        kept while the sensor's parameters are unchanged (reading its transform back would wait for
-        every kernel in flight)."""
+        kept while the sensor's transform holds the same JIT variables (reading it back would wait
+        for every kernel in flight); the kept transform keeps them alive, so they are not reused."""
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
         if self.view_baked:
-            state = (id(sensor), _media.parameter_state([sensor]))
-            if self._views[0] != state:
-                self._views = (state, camera_view(sensor))
+            to_world = sensor.world_transform()
+            key = (id(sensor), tuple(dr.detail.collect_indices(to_world)))
+            if not key[1] or self._views[0] != key:
+                self._views = (key, camera_view(sensor), to_world)
         self._view = self._views[1] if self.view_baked else None
         try:
             yield
