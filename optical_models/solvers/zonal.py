@@ -70,6 +70,8 @@ from .harmonics import source_displacement
 from .zonal_factors import far_pair, near_class, near_form_factor, self_collision
 
 DENSE_MAX = 4096          # 16³ voxels: F is 4096² float32 = 64 MB per channel
+DENSE_ROWS = 64           # rows of F per step of its build: 16³ warm 3.2 s against 3.9-5.3 s at 8 rows
+                          # (2-core CPU; 128 the same as 64, 256 slower), ~150 MB of path gathers per step
 ASPECT_MAX = 4.0          # warn above this voxel aspect ratio (the pair forms assume near-cubic voxels)
 BALANCE_TOL = 1e-6        # max |Δd| / (1 + |d|) of the balancing iteration at convergence
 BALANCE_MAX_ITER = 100
@@ -125,7 +127,7 @@ def _coords(shape):
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
-def dense_form_factors(sigma_t, spacing, chunk=8):
+def dense_form_factors(sigma_t, spacing, chunk=DENSE_ROWS):
     """F [N, N] for one channel, sigma_t [nz, ny, nx] (N = nz·ny·nx ≤ DENSE_MAX)."""
     shape = tuple(sigma_t.shape)
     n = int(np.prod(shape))
