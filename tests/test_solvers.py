@@ -52,15 +52,53 @@ def hetero(n, seed=1):
 
 
 def test_exchange_areas_are_symmetric():
-    # G_ij = F_ij·tau_j is symmetric (reciprocity) for the far, near, self and clustered coarse
-    # terms; float32 rounding only: measured max |G - G^T| / max G 1.4e-8, dense and clustered
+    # G_ij = F_ij·tau_j is symmetric (reciprocity). The dense build computes F_ij/tau_i once per pair
+    # and mirrors it, which is right only if the far and near kernels are symmetric in (i, j):
+    # checked on random pairs (float32 rounding only: measured 9.5e-8 far, 0 near). The clustered operator's
+    # fine and coarse terms are checked whole: measured max |G - G^T| / max G 1.4e-8.
+    rng = np.random.default_rng(3)
+    ti, tj = (jnp.asarray(rng.uniform(0.0, 3.0, 512).astype(np.float32)) for _ in range(2))
+    dw = jnp.asarray(rng.integers(-7, 8, (512, 3)).astype(np.float32))
+    dw = dw.at[:, 0].set(jnp.where(jnp.max(jnp.abs(dw), -1) < 2, 5.0, dw[:, 0]))
+    od, r2 = jnp.asarray(rng.uniform(0, 4, 512).astype(np.float32)), jnp.sum(dw * dw, -1)
+    a, b = zonal.far_kernel(ti, tj, dw, od, r2, SP), zonal.far_kernel(tj, ti, -dw, od, r2, SP)
+    assert float(jnp.max(jnp.abs(a - b))) < 1e-6 * float(jnp.max(a))
+    cls = jnp.asarray(rng.integers(0, 7, 512))
+    a, b = zonal.near_kernel(ti, tj, cls, SP), zonal.near_kernel(tj, ti, cls, SP)
+    assert float(jnp.max(jnp.abs(a - b))) < 1e-6 * float(jnp.max(a))
     m = hetero(8)
     tau = m.sigma_t[..., 0].reshape(-1)
-    G = np.asarray(zonal.dense_form_factors(m.sigma_t[..., 0], SP) * tau[None, :])
-    assert np.abs(G - G.T).max() < 1e-6 * G.max()
     apply = zonal.clustered_operator(m.sigma_t[..., 0], SP, 2)
     Gc = np.asarray(jax.vmap(apply, 1, 1)(jnp.diag(tau)))
     assert np.abs(Gc - Gc.T).max() < 1e-6 * Gc.max()
+
+
+def test_dense_build_equals_the_pair_formulas():
+    # the tiled, mirrored build (tile pairs I <= J, each summing only the path chunks its pairs can
+    # cross) against every pair evaluated directly: the optical depth over all of its path cells,
+    # then far_pair / near_form_factor / self_collision. A grid that the 4³ tiles do not divide,
+    # with vacuum and near-vacuum voxels, and voxels that are not cubes. float32 summation order
+    # only: measured max |F - ref| / max F 5.7e-8.
+    sig = np.asarray(hetero(8).sigma_t[..., 0])[:5, :7, :6]
+    sp = (1.0, 1.2, 0.9)
+    n = sig.size
+    _, ext, pflat, plen, r2 = zonal._paths(sig.shape, sp, tuple(k - 1 for k in sig.shape[::-1]))
+    c = zonal._coords(sig.shape)
+    i, j = (v.reshape(-1) for v in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
+    d = c[j] - c[i]
+    off = zonal._offset_index(d, ext)
+    t = sig.reshape(-1)
+    od = np.sum(t[i[:, None] + pflat[off]] * plen[off], -1)
+    cheb = np.abs(d).max(-1)
+    far = zonal.far_pair(t[i], t[j], np.where(cheb[:, None] > 1, d * np.asarray(sp), sp), od, r2[off], sp)
+    near = zonal.near_form_factor(t[i], t[j], zonal.near_class(d), sp)
+    ref = np.where(cheb > 1, far, np.where(cheb == 1, near, np.asarray(zonal.self_collision(t, sp))[i]))
+    F = np.asarray(zonal.dense_form_factors(jnp.asarray(sig), sp)).reshape(-1)
+    assert np.abs(F - ref).max() < 1e-5 * ref.max()
+    # finite derivatives where both voxels of a near pair are vacuum (the table's upper clamp once
+    # divided by max(tau, 1e-30) there, and its derivative overflowed: NaN in 35 of these 210 voxels)
+    grad = jax.grad(lambda s: jnp.sum(zonal.dense_form_factors(s, sp)))(jnp.asarray(sig))
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_escape_probability_matches_monte_carlo():

@@ -67,11 +67,12 @@ import optimistix as optx
 from optical_models.errors import InputError
 from . import first_collision, grid, krylov
 from .harmonics import source_displacement
-from .zonal_factors import far_pair, near_class, near_form_factor, self_collision
+from .zonal_factors import far_kernel, far_pair, near_class, near_form_factor, near_kernel, self_collision
 
 DENSE_MAX = 4096          # 16³ voxels: F is 4096² float32 = 64 MB per channel
-DENSE_ROWS = 64           # rows of F per step of its build: 16³ warm 3.2 s against 3.9-5.3 s at 8 rows
-                          # (2-core CPU; 128 the same as 64, 256 slower), ~150 MB of path gathers per step
+DENSE_TILE = 4            # voxels per edge of the tiles whose pairs the dense build takes together
+DENSE_STEP = 16           # tile pairs per step of the dense build
+PATH_CHUNK = 8            # path cells per chunk of a pair's optical-depth sum
 ASPECT_MAX = 4.0          # warn above this voxel aspect ratio (the pair forms assume near-cubic voxels)
 BALANCE_TOL = 1e-6        # max |Δd| / (1 + |d|) of the balancing iteration at convergence
 BALANCE_MAX_ITER = 100
@@ -126,9 +127,51 @@ def _coords(shape):
     return np.stack([ix.ravel(), iy.ravel(), iz.ravel()], 1).astype(np.int32)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def dense_form_factors(sigma_t, spacing, chunk=DENSE_ROWS):
-    """F [N, N] for one channel, sigma_t [nz, ny, nx] (N = nz·ny·nx ≤ DENSE_MAX)."""
+@functools.lru_cache(maxsize=8)
+def _tile_pairs(shape, tile, kmax, step):
+    """The dense build's work list: voxels in tiles of ``tile``³ and the tile pairs I <= J, ordered
+    by the longest path between them.
+
+    Returns (flat [T, M] and coords [T, M, 3] of each tile's slots, a slot past the grid repeating the
+    tile's last voxel; pos [N], the slot of each voxel in T·M order; pairs [S, step, 2], the pairs in
+    steps of ``step``; chunks [S], the PATH_CHUNK-cell chunks of path that no pair of the step needs
+    more of: a centre-to-centre segment crosses at most Σ_a |d_a| - 1 cells between its ends;
+    sel [T·T]: the row of [pair blocks; their transposes] that holds tile pair (I, J)).
+    """
+    size = np.asarray(shape[::-1])                                           # (nx, ny, nz)
+    t = np.minimum(tile, size)
+    nt = -(-size // t)
+    loc = np.stack(np.meshgrid(*(np.arange(k) for k in t), indexing="ij"), -1).reshape(-1, 3)
+    org = np.stack(np.meshgrid(*(np.arange(k) for k in nt), indexing="ij"), -1).reshape(-1, 3)
+    coords = np.minimum(org[:, None, :] * t + loc[None, :, :], size - 1)     # [T, M, 3]
+    flat = (coords[..., 2] * shape[1] + coords[..., 1]) * shape[2] + coords[..., 0]
+    inside = np.all(org[:, None, :] * t + loc[None, :, :] < size, -1)
+    pos = np.empty(int(np.prod(shape)), np.int64)
+    pos[flat[inside]] = np.flatnonzero(inside.reshape(-1))
+    I, J = np.triu_indices(len(org))
+    reach = np.minimum(np.abs(org[J] - org[I]) * t + t - 1, size - 1)
+    bound = np.minimum(kmax, np.maximum(reach.sum(1) - 1, 1))
+    order = np.argsort(bound, kind="stable")
+    pad = -len(order) % step
+    steps = np.concatenate([order, np.repeat(order[-1:], pad)]).reshape(-1, step)
+    chunks = -(-bound[steps[:, -1]] // PATH_CHUNK)
+    row = np.empty(len(I), np.int64)
+    row[order] = np.arange(len(I))
+    sel = np.empty((len(org), len(org)), np.int64)
+    sel[I, J] = row
+    sel[J, I] = row + len(I)                                                 # the transposed copies
+    sel[I[I == J], I[I == J]] = row[I == J]
+    return (flat.astype(np.int32), coords.astype(np.int32), pos, np.stack([I, J], 1)[steps].astype(np.int32),
+            chunks.astype(np.int32), sel.reshape(-1))
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def dense_form_factors(sigma_t, spacing):
+    """F [N, N] for one channel, sigma_t [nz, ny, nx] (N = nz·ny·nx ≤ DENSE_MAX).
+
+    Built from the symmetric kernel h_ij = F_ij/tau_i (``far_kernel``, ``near_kernel``): h of the
+    tile pairs I <= J (``_tile_pairs``), each pair's optical depths summed over no more chunks of
+    path than its paths can cross, then F = tau_i·h with F_ii = P_self(tau_i)."""
     shape = tuple(sigma_t.shape)
     n = int(np.prod(shape))
     if n > DENSE_MAX:
@@ -136,29 +179,35 @@ def dense_form_factors(sigma_t, spacing, chunk=DENSE_ROWS):
                          "the limit is %d voxels (16^3): use far_field='clustered' or resample"
                          % (shape, n, n * n * 4 / 2 ** 20, DENSE_MAX))
     reach = tuple(n_ - 1 for n_ in shape[::-1])
-    _, ext, pflat, plen, r2 = (jnp.asarray(v) if isinstance(v, np.ndarray) else v
-                               for v in _paths(shape, tuple(spacing), reach))
-    coords = jnp.asarray(_coords(shape))
+    _, ext, pflat, plen, r2 = _paths(shape, tuple(spacing), reach)
+    flat, coords, pos, steps, chunks, sel = _tile_pairs(shape, DENSE_TILE, pflat.shape[1], DENSE_STEP)
+    nk = -(-pflat.shape[1] // PATH_CHUNK)
+    pf, pl = (jnp.asarray(np.pad(v, ((0, 0), (0, nk * PATH_CHUNK - v.shape[1])))
+                          .reshape(len(v), nk, PATH_CHUNK).transpose(1, 0, 2)) for v in (pflat, plen))
     sig = sigma_t.reshape(-1)
-    P = self_collision(sig, spacing)
     sp = jnp.asarray(spacing, jnp.float32)
-    while n % chunk:
-        chunk //= 2
-    rows = jnp.arange(n).reshape(-1, chunk)
+    tflat, tcoords, r2 = jnp.asarray(flat), jnp.asarray(coords), jnp.asarray(r2)
 
     @jax.checkpoint
-    def block(r):
-        d = coords[None, :, :] - coords[r][:, None, :]
-        off = _offset_index(d, ext)                                                # [B, N]
-        idx = r[:, None, None] + pflat[off]
-        od = jnp.sum(sig[idx] * plen[off], -1)
+    def block(args):
+        ij, k = args
+        fi, fj = tflat[ij[:, 0]], tflat[ij[:, 1]]                                    # [B, M]
+        d = tcoords[ij[:, 1]][:, None, :, :] - tcoords[ij[:, 0]][:, :, None, :]       # [B, M, M, 3]
+        off = _offset_index(d, ext)
+
+        def path(od, c):
+            return jax.lax.cond(c < k, lambda: od + jnp.sum(sig[fi[:, :, None, None] + pf[c][off]] * pl[c][off], -1),
+                                lambda: od), None
+        od = jax.lax.scan(path, jnp.zeros(off.shape, sig.dtype), jnp.arange(nk))[0]
+        ti, tj = sig[fi][:, :, None], sig[fj][:, None, :]
         far = jnp.max(jnp.abs(d), -1) > 1
-        f = far_pair(sig[r][:, None], sig[None, :], jnp.where(far[..., None], d * sp, sp), od, r2[off], spacing)
-        f = jnp.where(far, f, 0.0)
-        nearby = jnp.max(jnp.abs(d), -1) == 1
-        f = jnp.where(nearby, near_form_factor(sig[r][:, None], sig[None, :], near_class(d), spacing), f)
-        return jnp.where(r[:, None] == jnp.arange(n)[None, :], P[r][:, None], f)
-    return jax.lax.map(block, rows).reshape(n, n)
+        h = jnp.where(far, far_kernel(ti, tj, jnp.where(far[..., None], d * sp, sp), od, r2[off], spacing), 0.0)
+        return jnp.where(jnp.max(jnp.abs(d), -1) == 1, near_kernel(ti, tj, near_class(d), spacing), h)
+    t, m = flat.shape
+    h = jax.lax.map(block, (jnp.asarray(steps), jnp.asarray(chunks))).reshape(-1, m, m)[:t * (t + 1) // 2]
+    h = jnp.concatenate([h, jnp.swapaxes(h, 1, 2)])[sel]                             # [T·T, M, M]
+    h = h.reshape(t, t, m, m).transpose(0, 2, 1, 3).reshape(t * m, t * m)[pos][:, pos]
+    return (sig[:, None] * h).at[jnp.arange(n), jnp.arange(n)].set(self_collision(sig, spacing))
 
 
 def clustered_operator(sigma_t, spacing, block):

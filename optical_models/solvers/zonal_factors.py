@@ -84,6 +84,11 @@ def _near_table(spacing, n_tab=81, n_ang=40, n_s=24):
 
 def near_form_factor(tau_i, tau_j, cls, spacing):
     """F_ij for neighbours of class NEAR[cls] (array): (tau_i/tau_m)·K(tau_m), tau_m = (tau_i+tau_j)/2."""
+    return tau_i * near_kernel(tau_i, tau_j, cls, spacing)
+
+
+def near_kernel(tau_i, tau_j, cls, spacing):
+    """F_ij/tau_i of neighbours of class NEAR[cls], K(tau_m)/tau_m: symmetric in i and j."""
     logx, tab = _near_table(tuple(spacing))
     ltab = jnp.asarray(np.log(np.maximum(tab, 1e-300)), jnp.float32)
     lmin = min(spacing)
@@ -95,8 +100,8 @@ def near_form_factor(tau_i, tau_j, cls, spacing):
     w = f - i0
     k = jnp.exp(ltab[cls, i0] * (1 - w) + ltab[cls, i0 + 1] * w)
     # K ∝ tau below the table, K ∝ 1/tau above it
-    k = k * jnp.where(xt < x, xt / x, 1.0) * jnp.where(xt > x, x / jnp.maximum(xt, 1e-30), 1.0)
-    return jnp.where(tm > 0, tau_i / jnp.where(tm > 0, tm, 1.0), 0.0) * k
+    k = k * jnp.where(xt < x, xt / x, 1.0) * jnp.where(xt > x, x / jnp.where(xt > x, xt, 1.0), 1.0)
+    return jnp.where(tm > 0, k / jnp.where(tm > 0, tm, 1.0), 0.0)
 
 
 def near_class(d):
@@ -144,6 +149,11 @@ def far_pair(tau_i, tau_j, dw, od, r2, spacing):
     """F_ij, j not adjacent: escape factors, the coupling of 1/r² with the positions in the voxels
     (first order in the weighted longitudinal offset, second order in the variances) and the
     lengthening of the path by transverse offsets."""
+    return tau_i * far_kernel(tau_i, tau_j, dw, od, r2, spacing)
+
+
+def far_kernel(tau_i, tau_j, dw, od, r2, spacing):
+    """F_ij/tau_i of ``far_pair``: symmetric in i and j (dw enters by its absolute components)."""
     V = float(np.prod(spacing))
     r = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0))
     om = jnp.abs(dw) / r[..., None]
@@ -162,5 +172,5 @@ def far_pair(tau_i, tau_j, dw, od, r2, spacing):
     lateral = jnp.exp(-tau_path * trans / (2.0 * r))       # e^{-tau t²/2r}: transverse offsets t
     # (corr + var/r²) is a second-order expansion in voxel size / r: it turns negative for voxels
     # much wider than the pair distance (flat voxels, see zonal.ASPECT_MAX); F is never negative.
-    return (tau_i * V / (4 * np.pi)) * moment_factor(tau_i, dw, spacing) * moment_factor(tau_j, dw, spacing) \
+    return (V / (4 * np.pi)) * moment_factor(tau_i, dw, spacing) * moment_factor(tau_j, dw, spacing) \
         * jnp.maximum(corr + var / (r * r), 0.0) * lateral * jnp.exp(-od) / (r * r)
