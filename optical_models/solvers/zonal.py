@@ -286,15 +286,19 @@ def balance_factors(apply, tau, escape, tol=BALANCE_TOL, max_iter=BALANCE_MAX_IT
     """
     active = (tau > 0) & (1 - escape > MIN_INTERCEPT)
     b = jnp.where(active, tau * (1 - escape), 1.0)
-
-    def step(d, ap):
-        gd = ap(tau * d)
-        ok = active & (gd > 0)
-        return jnp.where(ok, jnp.sqrt(jnp.where(ok, d * b / jnp.where(ok, gd, 1.0), 1.0)), 1.0)
     solver = optx.FixedPointIteration(rtol=tol, atol=tol)
     adj = optx.ImplicitAdjoint(linear_solver=krylov.Krylov(tol, 40, max_iter))
-    out = optx.fixed_point(step, solver, jnp.ones_like(tau), apply, max_steps=max_iter, throw=False, adjoint=adj)
+    out = optx.fixed_point(_balance_step, solver, jnp.ones_like(tau), (apply, tau, b, active), max_steps=max_iter,
+                           throw=False, adjoint=adj)
     return out.value, out.stats["num_steps"], out.result == optx.RESULTS.successful
+
+
+def _balance_step(d, args):
+    """d <- sqrt(d·b/(G d)) (module level, so that every solve reuses one compiled iteration)."""
+    apply, tau, b, active = args
+    gd = apply(tau * d)
+    ok = active & (gd > 0)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, d * b / jnp.where(ok, gd, 1.0), 1.0)), 1.0)
 
 
 # ---------------------------------------------------------------- first-collision dipole
@@ -453,13 +457,19 @@ def solve_zonal(medium, lights=None, *, tol=1e-5, max_iter=500, method="auto", f
     return grid.finish(sol, t0, max_iter)
 
 
+def _source_step(g, args):
+    """g <- e + a·F g (module level, so that every channel and solve reuses one compiled iteration)."""
+    apply, a, e = args
+    return e + a * apply(g)
+
+
 def _solve_linear(apply, a, e, method, tol, max_iter):
     """(I - a·F) g = e by fixed-point iteration or GMRES; derivatives by implicit adjoints whose
     solves (and the primal GMRES) use krylov.Krylov (a 2-norm test float32 can meet)."""
     krylov_solver = krylov.Krylov(tol, 40, max_iter)
     if method == "fixed_point":
         solver = optx.FixedPointIteration(rtol=tol, atol=tol * 1e-3 * (jnp.max(jnp.abs(e)) + 1e-30))
-        out = optx.fixed_point(lambda g, ap: e + a * ap(g), solver, e, apply, max_steps=max_iter, throw=False,
+        out = optx.fixed_point(_source_step, solver, e, (apply, a, e), max_steps=max_iter, throw=False,
                                adjoint=optx.ImplicitAdjoint(linear_solver=krylov_solver))
         return out.value, out.stats["num_steps"], out.result == optx.RESULTS.successful
     op = lx.FunctionLinearOperator(lambda g: g - a * apply(g), jax.ShapeDtypeStruct(e.shape, e.dtype))

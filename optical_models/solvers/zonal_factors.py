@@ -38,10 +38,24 @@ def _self_table(spacing, n_tab=161, n_ang=64, n_s=24):
         S = -np.expm1(-tau * R)                                  # [a, a]
         s = 0.5 * S[..., None] * (gs + 1)                        # [a, a, n_s]
         r = -np.log1p(-s) / tau
-        prod = np.prod(np.clip(l - r[..., None] * om[:, :, None, :], 0, None), -1)
+        prod = _box_overlap(l, r, om, 0.0)
         inner = 0.5 * S * np.sum(ws * prod, -1)
         out[k] = 2.0 / (np.pi * V) * np.sum(W * inner)
     return logx, out
+
+
+def _box_overlap(l, r, om, shift):
+    """Π_k max(0, l_k - |r·Ω_k - shift_k|) [a, a, s] for distances r >= 0 [a, a, s] along octant
+    directions om >= 0 [a, a, 3]: the volume of the point pairs of two boxes offset by ``shift`` whose
+    difference vector is r·Ω (one axis at a time, with no [a, a, s, 3] temporaries: 2.8 s -> 1.0 s
+    for both tables, bit for bit the same)."""
+    shift = np.broadcast_to(shift, 3)
+    out = None
+    for k in range(3):
+        x = r * om[:, :, None, k]
+        side = np.clip(l[k] - (np.abs(x - shift[k]) if shift[k] else x), 0, None)
+        out = side if out is None else out * side
+    return out
 
 
 NEAR = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1) if dx or dy or dz]
@@ -76,7 +90,7 @@ def _near_table(spacing, n_tab=81, n_ang=40, n_s=24):
             s0, s1 = -np.expm1(-tau * r0), -np.expm1(-tau * r1)
             s = s0[..., None] + 0.5 * (s1 - s0)[..., None] * (gs + 1)
             r = -np.log1p(-s) / tau
-            wgt = np.prod(np.clip(l - np.abs(r[..., None] * om[:, :, None, :] - d * l), 0, None), -1)
+            wgt = _box_overlap(l, r, om, d * l)
             inner = 0.5 * (s1 - s0) * np.sum(ws * wgt, -1)
             out[c, k] = fold / (4 * np.pi * V) * np.sum(W * inner)
     return logx, out
