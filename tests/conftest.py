@@ -15,6 +15,10 @@ import jax  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", str(pathlib.Path.home() / ".cache" / "optical-models" / "jax"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+# XLA's optimisation passes off for the whole suite: its JAX work is compile-bound (small grids, hundreds
+# of small programs). Measured cold on test_solvers, _harmonics, _ordinates, _grid_slab and
+# _grid_integrators: 257 s -> 194 s. The package itself runs with them on.
+jax.config.update("jax_disable_most_optimizations", True)
 
 # The big volumes of the project's data catalogue: only benchmarks need them, and the one test that
 # checks presets against them skips (with this path in its reason) when they are absent.

@@ -10,8 +10,8 @@ albedo 0.2-0.9, solved on the tiny grid 2³ (resolution 4 earlier: AD within 2e-
 three solvers). With L_ms held constant the check fails (test_detached_solve_fails_the_check).
 
 Cost: at this size the time is XLA compilation, not the solve: the adjoint runs op by op through
-dr.wrap (~270 small compiles per solver), so XLA's optimisation passes are switched off for this
-module (S2 adjoint at resolution 2: 57 s -> 28 s), and each solver's albedo check reuses the ops
+dr.wrap (~270 small compiles per solver), so XLA's optimisation passes are switched off (for the
+whole suite, tests/conftest.py; S2 adjoint at resolution 2: 57 s -> 28 s), and each solver's albedo check reuses the ops
 its sigma_t check compiled. Measured on the shared 2-core machine at load ~10 (five sessions):
 P-N 111 s, S4 141 s, zonal 386 s; jitting the wrapped solve would compile it once.
 """
@@ -24,15 +24,6 @@ from optical_models.app.render import plugin_exists
 from helpers import KEY, RES, check_gradient, grad_scene, grid, random_medium
 
 SOLVERS = ["dvr_pn", "dvr_discrete_ordinates", "dvr_zonal"]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def cheap_compiles():
-    import jax
-    before = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", before)
 
 
 def solver_scene(name):

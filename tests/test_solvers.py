@@ -66,6 +66,11 @@ def test_exchange_areas_are_symmetric():
     cls = jnp.asarray(rng.integers(0, 7, 512))
     a, b = zonal.near_kernel(ti, tj, cls, SP), zonal.near_kernel(tj, ti, cls, SP)
     assert float(jnp.max(jnp.abs(a - b))) < 1e-6 * float(jnp.max(a))
+    # finite derivatives where both voxels of a near pair are vacuum (the table's upper clamp once
+    # divided by max(tau, 1e-30) there, and its derivative overflowed: NaN in 35 of the 210 voxels
+    # of test_dense_build_equals_the_pair_formulas's grid)
+    vacuum = jax.grad(lambda t: jnp.sum(zonal.near_kernel(t, t, cls[:2], SP)))(jnp.zeros(2))
+    assert np.all(np.isfinite(np.asarray(vacuum)))
     m = hetero(8)
     tau = m.sigma_t[..., 0].reshape(-1)
     apply = zonal.clustered_operator(m.sigma_t[..., 0], SP, 2)
@@ -90,15 +95,15 @@ def test_dense_build_equals_the_pair_formulas():
     t = sig.reshape(-1)
     od = np.sum(t[i[:, None] + pflat[off]] * plen[off], -1)
     cheb = np.abs(d).max(-1)
-    far = zonal.far_pair(t[i], t[j], np.where(cheb[:, None] > 1, d * np.asarray(sp), sp), od, r2[off], sp)
-    near = zonal.near_form_factor(t[i], t[j], zonal.near_class(d), sp)
+
+    @jax.jit                                        # one compile instead of one per operation
+    def pairs(ti, tj, dw, od, r2, cls):
+        return zonal.far_pair(ti, tj, dw, od, r2, sp), zonal.near_form_factor(ti, tj, cls, sp)
+    far, near = pairs(t[i], t[j], np.where(cheb[:, None] > 1, d * np.asarray(sp), sp), od, r2[off],
+                      np.asarray(zonal.near_class(d)))
     ref = np.where(cheb > 1, far, np.where(cheb == 1, near, np.asarray(zonal.self_collision(t, sp))[i]))
     F = np.asarray(zonal.dense_form_factors(jnp.asarray(sig), sp)).reshape(-1)
     assert np.abs(F - ref).max() < 1e-5 * ref.max()
-    # finite derivatives where both voxels of a near pair are vacuum (the table's upper clamp once
-    # divided by max(tau, 1e-30) there, and its derivative overflowed: NaN in 35 of these 210 voxels)
-    grad = jax.grad(lambda s: jnp.sum(zonal.dense_form_factors(s, sp)))(jnp.asarray(sig))
-    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_escape_probability_matches_monte_carlo():
@@ -179,6 +184,7 @@ def test_no_nan_for_vacuum_and_huge_extinction():
 
 
 def test_zonal_gradient_matches_finite_differences():
+    @jax.jit                                     # one compile for the solve instead of one per operation
     def loss(scale, alb):
         sig = jnp.full((5, 5, 5), 1.3) * scale       # off the tables' knots (piecewise-linear)
         m = grid.GridMedium(sig, alb, 0.0, SP)
