@@ -132,8 +132,8 @@ def _tile_pairs(shape, tile, kmax, step):
     """The dense build's work list: voxels in tiles of ``tile``³ and the tile pairs I <= J, ordered
     by the longest path between them.
 
-    Returns (flat [T, M] and coords [T, M, 3] of each tile's slots, a slot past the grid repeating the
-    tile's last voxel; pos [N], the slot of each voxel in T·M order; pairs [S, step, 2], the pairs in
+    Returns (flat [T, M] and coords [T, M, 3] of each tile's slots, a slot past the grid standing on the
+    tile's voxel nearest to it (its entries are computed and dropped); pos [N], the slot of each voxel in T·M order; pairs [S, step, 2], the pairs in
     steps of ``step``; chunks [S], the PATH_CHUNK-cell chunks of path that no pair of the step needs
     more of: a centre-to-centre segment crosses at most Σ_a |d_a| - 1 cells between its ends;
     sel [T·T]: the row of [pair blocks; their transposes] that holds tile pair (I, J)).
