@@ -81,7 +81,7 @@ def test_exchange_areas_are_symmetric():
 def test_dense_build_equals_the_pair_formulas():
     # the tiled, mirrored build (tile pairs I <= J, each summing only the path chunks its pairs can
     # cross) against every pair evaluated directly: the optical depth over all of its path cells,
-    # then far_pair / near_form_factor / self_collision. A grid that the 4³ tiles do not divide,
+    # then tau_i times far_kernel / near_kernel, or self_collision. A grid that the 4³ tiles do not divide,
     # with vacuum and near-vacuum voxels, and voxels that are not cubes. float32 summation order
     # only: measured max |F - ref| / max F 5.7e-8.
     sig = np.asarray(hetero(8).sigma_t[..., 0])[:5, :7, :6]
@@ -98,7 +98,7 @@ def test_dense_build_equals_the_pair_formulas():
 
     @jax.jit                                        # one compile instead of one per operation
     def pairs(ti, tj, dw, od, r2, cls):
-        return zonal.far_pair(ti, tj, dw, od, r2, sp), zonal.near_form_factor(ti, tj, cls, sp)
+        return ti * zonal.far_kernel(ti, tj, dw, od, r2, sp), ti * zonal.near_kernel(ti, tj, cls, sp)
     far, near = pairs(t[i], t[j], np.where(cheb[:, None] > 1, d * np.asarray(sp), sp), od, r2[off],
                       np.asarray(zonal.near_class(d)))
     ref = np.where(cheb > 1, far, np.where(cheb == 1, near, np.asarray(zonal.self_collision(t, sp))[i]))

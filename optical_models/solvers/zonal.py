@@ -67,7 +67,7 @@ import optimistix as optx
 from optical_models.errors import InputError
 from . import first_collision, grid, krylov
 from .harmonics import source_displacement
-from .zonal_factors import far_kernel, far_pair, near_class, near_form_factor, near_kernel, self_collision
+from .zonal_factors import far_kernel, near_class, near_kernel, self_collision
 
 DENSE_MAX = 4096          # 16³ voxels: F is 4096² float32 = 64 MB per channel
 DENSE_TILE = 4            # voxels per edge of the tiles whose pairs the dense build takes together
@@ -125,6 +125,16 @@ def _coords(shape):
     nz, ny, nx = shape
     iz, iy, ix = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
     return np.stack([ix.ravel(), iy.ravel(), iz.ravel()], 1).astype(np.int32)
+
+
+def _pair_kernel(tau_i, tau_j, d, od, r2, spacing):
+    """h_ij = F_ij/tau_i of voxel pairs i != j at cell offsets d [..., 3] (``far_kernel`` beyond the
+    neighbours, ``near_kernel`` for them; 0 for d = 0), od the optical depth between the centres."""
+    cheb = jnp.max(jnp.abs(d), -1)
+    sp = jnp.asarray(spacing, jnp.float32)
+    dw = jnp.where((cheb > 1)[..., None], d * sp, sp)                   # world offset (a stand-in at d = 0)
+    h = jnp.where(cheb > 1, far_kernel(tau_i, tau_j, dw, od, r2, spacing), 0.0)
+    return jnp.where(cheb == 1, near_kernel(tau_i, tau_j, near_class(d), spacing), h)
 
 
 @functools.lru_cache(maxsize=8)
@@ -185,7 +195,6 @@ def dense_form_factors(sigma_t, spacing):
     pf, pl = (jnp.asarray(np.pad(v, ((0, 0), (0, nk * PATH_CHUNK - v.shape[1])))
                           .reshape(len(v), nk, PATH_CHUNK).transpose(1, 0, 2)) for v in (pflat, plen))
     sig = sigma_t.reshape(-1)
-    sp = jnp.asarray(spacing, jnp.float32)
     tflat, tcoords, r2 = jnp.asarray(flat), jnp.asarray(coords), jnp.asarray(r2)
 
     @jax.checkpoint
@@ -199,10 +208,7 @@ def dense_form_factors(sigma_t, spacing):
             return jax.lax.cond(c < k, lambda: od + jnp.sum(sig[fi[:, :, None, None] + pf[c][off]] * pl[c][off], -1),
                                 lambda: od), None
         od = jax.lax.scan(path, jnp.zeros(off.shape, sig.dtype), jnp.arange(nk))[0]
-        ti, tj = sig[fi][:, :, None], sig[fj][:, None, :]
-        far = jnp.max(jnp.abs(d), -1) > 1
-        h = jnp.where(far, far_kernel(ti, tj, jnp.where(far[..., None], d * sp, sp), od, r2[off], spacing), 0.0)
-        return jnp.where(jnp.max(jnp.abs(d), -1) == 1, near_kernel(ti, tj, near_class(d), spacing), h)
+        return _pair_kernel(sig[fi][:, :, None], sig[fj][:, None, :], d, od, r2[off], spacing)
     t, m = flat.shape
     h = jax.lax.map(block, (jnp.asarray(steps), jnp.asarray(chunks))).reshape(-1, m, m)[:t * (t + 1) // 2]
     h = jnp.concatenate([h, jnp.swapaxes(h, 1, 2)])[sel]                             # [T·T, M, M]
@@ -224,7 +230,6 @@ def clustered_operator(sigma_t, spacing, block):
     n = int(np.prod(shape))
     sig = sigma_t.reshape(-1)
     P = self_collision(sig, spacing)
-    sp = jnp.asarray(spacing, jnp.float32)
     reach = (2 * b - 1,) * 3
     _, ext, pflat, plen, r2 = (jnp.asarray(v) if isinstance(v, np.ndarray) else v
                                for v in _paths(shape, tuple(spacing), reach))
@@ -246,12 +251,7 @@ def clustered_operator(sigma_t, spacing, block):
         i, d, jn, valid = args
         off = _offset_index(d, ext)
         od = jnp.sum(sig[i[:, None, None] + pflat[off]] * plen[off], -1)
-        far = jnp.max(jnp.abs(d), -1) > 1
-        f = far_pair(sig[i][:, None], sig[jn], jnp.where(far[..., None], d * sp, sp), od, r2[off], spacing)
-        f = jnp.where(far, f, 0.0)
-        f = jnp.where(jnp.max(jnp.abs(d), -1) == 1,
-                      near_form_factor(sig[i][:, None], sig[jn], near_class(d), spacing), f)
-        return jnp.where(valid, f, 0.0)
+        return jnp.where(valid, sig[i][:, None] * _pair_kernel(sig[i][:, None], sig[jn], d, od, r2[off], spacing), 0.0)
     chunk = 512 if n % 512 == 0 else 1
     near = jax.lax.map(near_rows, (jnp.arange(n).reshape(-1, chunk), d.reshape(-1, chunk, *d.shape[1:]),
                                    jn.reshape(-1, chunk, jn.shape[1]), valid.reshape(-1, chunk, valid.shape[1])))

@@ -2,10 +2,12 @@
 neighbours and far voxels; the formulas and their accuracy are in ``zonal``'s docstring.
 
 * ``self_collision``: F_ii = P_self(tau_i), tabulated exactly for the homogeneous box.
-* ``near_form_factor`` (class ``near_class``): face/edge/corner neighbours, the exact
-  homogeneous pair integral K_d(tau_m) scaled by tau_i/tau_m.
-* ``far_pair``: tau_i V m_i m_j T_ij/(4π r²) with the escape factor ``moment_factor`` and the
-  first-order coupling of 1/r² with the positions inside the voxels.
+* The other pairs as the kernel h_ij = F_ij/tau_i, symmetric in i and j (reciprocity), so the
+  dense build computes it once per pair:
+  * ``near_kernel`` (class ``near_class``): face/edge/corner neighbours, the exact homogeneous
+    pair integral K_d(tau_m)/tau_m;
+  * ``far_kernel``: V m_i m_j T_ij/(4π r²) with the escape factor ``moment_factor`` and the
+    first-order coupling of 1/r² with the positions inside the voxels.
 """
 import functools
 
@@ -50,11 +52,9 @@ def _box_overlap(l, r, om, shift):
     difference vector is r·Ω (one axis at a time, with no [a, a, s, 3] temporaries: 2.8 s -> 1.0 s
     for both tables, bit for bit the same)."""
     shift = np.broadcast_to(shift, 3)
-    out = None
+    out = 1.0
     for k in range(3):
-        x = r * om[:, :, None, k]
-        side = np.clip(l[k] - (np.abs(x - shift[k]) if shift[k] else x), 0, None)
-        out = side if out is None else out * side
+        out = out * np.clip(l[k] - np.abs(r * om[:, :, None, k] - shift[k]), 0, None)
     return out
 
 
@@ -96,13 +96,8 @@ def _near_table(spacing, n_tab=81, n_ang=40, n_s=24):
     return logx, out
 
 
-def near_form_factor(tau_i, tau_j, cls, spacing):
-    """F_ij for neighbours of class NEAR[cls] (array): (tau_i/tau_m)·K(tau_m), tau_m = (tau_i+tau_j)/2."""
-    return tau_i * near_kernel(tau_i, tau_j, cls, spacing)
-
-
 def near_kernel(tau_i, tau_j, cls, spacing):
-    """F_ij/tau_i of neighbours of class NEAR[cls], K(tau_m)/tau_m: symmetric in i and j."""
+    """F_ij/tau_i of neighbours of class NEAR[cls] (array): K(tau_m)/tau_m, tau_m = (tau_i + tau_j)/2."""
     logx, tab = _near_table(tuple(spacing))
     ltab = jnp.asarray(np.log(np.maximum(tab, 1e-300)), jnp.float32)
     lmin = min(spacing)
@@ -159,15 +154,11 @@ def langevin(x):
     return jnp.where(small, x / 3.0, 1.0 / jnp.tanh(xs) - 1.0 / xs)
 
 
-def far_pair(tau_i, tau_j, dw, od, r2, spacing):
-    """F_ij, j not adjacent: escape factors, the coupling of 1/r² with the positions in the voxels
-    (first order in the weighted longitudinal offset, second order in the variances) and the
-    lengthening of the path by transverse offsets."""
-    return tau_i * far_kernel(tau_i, tau_j, dw, od, r2, spacing)
-
-
 def far_kernel(tau_i, tau_j, dw, od, r2, spacing):
-    """F_ij/tau_i of ``far_pair``: symmetric in i and j (dw enters by its absolute components)."""
+    """F_ij/tau_i, j not adjacent: escape factors, the coupling of 1/r² with the positions in the voxels
+    (first order in the weighted longitudinal offset, second order in the variances) and the
+    lengthening of the path by transverse offsets; symmetric in i and j (dw enters by its absolute
+    components)."""
     V = float(np.prod(spacing))
     r = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0))
     om = jnp.abs(dw) / r[..., None]
