@@ -9,7 +9,9 @@ can only match single scattering if the lookup is nearly free. Scene: the HG cub
 0.9 / 0.8 / 0.7: three channels). For S4, S8, P1 and zonal at ``--resolution`` and three
 gathers (baked: the default, one texel drawn with its trilinear weight, its source baked toward
 the perspective sensor, ``view_baked``; stochastic: the same texel's moments evaluated per sample,
-``view_baked = false``; trilinear: the eight corners' moments), ``--rounds`` rounds of warm renders
+``view_baked = false``; trilinear: the eight corners' moments) and the baked gather with
+``direct = "grid"`` (``direct``: S_1 from the solve's uncollided light, no emitter sample and no
+shadow feeler; its own solve), ``--rounds`` rounds of warm renders
 are timed side by side in this one process (single scattering, baked, stochastic, trilinear,
 interleaved; mi.render + dr.eval + dr.sync_thread,
 the first render of each compiled and excluded) and the medians compared: ratio = median
@@ -29,6 +31,9 @@ added_noise = sqrt(noise_stochastic² - noise_trilinear²), the noise the stocha
 (``added_noise_baked`` the same for the baked one). baked_rel_l2: the baked source's error, the
 relative L2 difference of the baked and the per-sample (stochastic) images at ``--bake-spp`` with
 the same seed (the same texels drawn), beside their noise there (``bake_noise_rel_l2``).
+direct_rel_l2: the relative L2 difference of the ``direct`` and the baked images there (the mean of
+two seeds each): how far S_1 from the grid is from the exact feelers' (errors against
+dvr_multiple_mc: ``benchmarks.grid_solvers``).
 
 Run:  python -m benchmarks.grid_gather [--resolution 16] [--spp 16] [--rounds 5]
 Writes benchmarks/results/grid_gather.json and benchmarks/charts/grid_gather.png.
@@ -47,7 +52,7 @@ from optical_models.app import bench
 MODELS = [("S4", "dvr_discrete_ordinates", {"order": 4}), ("S8", "dvr_discrete_ordinates", {"order": 8}),
           ("P1", "dvr_pn", {"order": 1}), ("zonal", "dvr_zonal", {})]
 ALBEDOS = {"grey": 0.9, "rgb": [0.9, 0.8, 0.7]}
-GATHERS = ("baked", "stochastic", "trilinear")
+GATHERS = ("baked", "stochastic", "trilinear", "direct")
 SETTINGS = {"baked": (True, True), "stochastic": (True, False), "trilinear": (False, False)}   # stochastic, view_baked
 
 
@@ -89,13 +94,14 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log, b
     sc = scene(ALBEDOS[albedo_name], size)
     ss = mi.load_dict({"type": "dvr_single_scatter"})
     integ = mi.load_dict(dict(type=model, resolution=resolution, **params))
+    direct = mi.load_dict(dict(type=model, resolution=resolution, direct="grid", **params))
 
-    def render(kind, seed, n=spp):          # one solve serves every gather: only the march is rebuilt
-        if kind != "single_scatter" and (integ.stochastic, integ.view_baked) != SETTINGS[kind]:
+    def render(kind, seed, n=spp):          # one solve serves the exact-S_1 gathers: only the march is rebuilt
+        if kind in SETTINGS and (integ.stochastic, integ.view_baked) != SETTINGS[kind]:
             (integ.stochastic, integ.view_baked), integ._cache = SETTINGS[kind], (None, None)
             grid_solvers.timed_render(sc, integ, n, seed)       # the rebuilt march's first render: not timed
         cpu = time.process_time()
-        img, wall = grid_solvers.timed_render(sc, ss if kind == "single_scatter" else integ, n, seed)
+        img, wall = grid_solvers.timed_render(sc, {"single_scatter": ss, "direct": direct}.get(kind, integ), n, seed)
         return img, wall, time.process_time() - cpu
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -116,7 +122,7 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log, b
             for k in times:
                 render(k, 99)                   # (a gather switch rebuilds the march here, not profiled)
                 prof[k].append(kernels(lambda: render(k, 100 + r)))
-        bake = {k: [render(k, s, bake_spp)[0] for s in (7, 8)] for k in GATHERS[:2]}
+        bake = {k: [render(k, s, bake_spp)[0] for s in (7, 8)] for k in GATHERS[:2] + ("direct",)}
     med = {k: float(np.median(v)) for k, v in times.items()}
     med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
     channels = int(integ.radiance.shape[-1])
@@ -132,21 +138,24 @@ def run(label, model, params, albedo_name, size, resolution, spp, rounds, log, b
            "kernel_ratio": {g: float(np.median([p["render_kernel_ms"] for p in prof[g]]) /
                                      np.median([p["render_kernel_ms"] for p in prof["single_scatter"]]))
                             for g in GATHERS},
-           "texels_per_lookup": {"baked": 1, "stochastic": 1, "trilinear": 8},
+           "texels_per_lookup": {"baked": 1, "stochastic": 1, "trilinear": 8, "direct": 1},
            "noise_rel_l2": {k: bench.rel_l2(*v) / np.sqrt(2) for k, v in images.items()}}
     for key, g in (("added_noise", "stochastic"), ("added_noise_baked", "baked")):
         row[key] = float(np.sqrt(max(row["noise_rel_l2"][g] ** 2 - row["noise_rel_l2"]["trilinear"] ** 2, 0)))
-    row.update(bake_spp=bake_spp, baked_rel_l2=float(np.mean([bench.rel_l2(b, s) for b, s in zip(*bake.values())])),
+    row.update(bake_spp=bake_spp, baked_rel_l2=float(np.mean([bench.rel_l2(b, s) for b, s in zip(bake["baked"], bake["stochastic"])])),
+               direct_rel_l2=bench.rel_l2(np.mean(bake["direct"], 0), np.mean(bake["baked"], 0)),
                bake_noise_rel_l2={k: bench.rel_l2(*v) / np.sqrt(2) for k, v in bake.items()})
     log("%-5s %-4s solve %6.1f s  ss %.3f s  baked %.3f s (x%.3f, cpu x%.3f, paired x%.3f [%.3f, %.3f], kernel x%.3f)"
-        "  stochastic x%.3f (cpu x%.3f, kernel x%.3f)  trilinear x%.3f  channels %d -> %s  ops %s  noise +%.4f / +%.4f"
-        "  baked error %.5f (noise %.5f)" % (
+        "  stochastic x%.3f (cpu x%.3f, kernel x%.3f)  trilinear x%.3f  direct x%.3f (paired x%.3f [%.3f, %.3f])"
+        "  channels %d -> %s  ops %s  noise +%.4f / +%.4f  baked error %.5f (noise %.5f)  direct - baked %.4f" % (
             label, albedo_name, row["solve_s"], med["single_scatter"], med["baked"], row["ratio"]["baked"],
             row["cpu_ratio"]["baked"], *(row["paired_ratio"]["baked"][f] for f in ("median", "p5", "p95")),
             row["kernel_ratio"]["baked"], row["ratio"]["stochastic"], row["cpu_ratio"]["stochastic"],
-            row["kernel_ratio"]["stochastic"], row["ratio"]["trilinear"], channels, "+".join(map(str, row["packets"])),
-            " / ".join("%d" % row["kernels"][k]["max_ops"] for k in times), row["added_noise_baked"],
-            row["added_noise"], row["baked_rel_l2"], row["bake_noise_rel_l2"]["stochastic"]))
+            row["kernel_ratio"]["stochastic"], row["ratio"]["trilinear"], row["ratio"]["direct"],
+            *(row["paired_ratio"]["direct"][f] for f in ("median", "p5", "p95")), channels,
+            "+".join(map(str, row["packets"])), " / ".join("%d" % row["kernels"][k]["max_ops"] for k in times),
+            row["added_noise_baked"], row["added_noise"], row["baked_rel_l2"], row["bake_noise_rel_l2"]["stochastic"],
+            row["direct_rel_l2"]))
     dr.flush_kernel_cache()
     dr.flush_malloc_cache()
     return row
@@ -157,7 +166,8 @@ def chart(result):
     rows = result["rows"]
     x = np.arange(len(rows))
     for i, g in enumerate(GATHERS):
-        ax.bar(x + (i - 1) * 0.27, [r["ratio"][g] for r in rows], 0.27, label="gather = %s" % g)
+        ax.bar(x + (i - 1.5) * 0.2, [r["ratio"][g] for r in rows], 0.2,
+               label="direct = grid (baked)" if g == "direct" else "gather = %s" % g)
     ax.axhline(1.0, color="k", lw=1, ls="--", label="dvr_single_scatter (target: <= 1)")
     ax.set_xticks(x, ["%s %s" % (r["solver"], r["albedo"]) for r in rows], fontsize=8)
     ax.set_ylabel("warm render time / dvr_single_scatter's (medians)")
@@ -188,8 +198,8 @@ def main(argv=None):
     result = dict(bench.bench_metadata(a.size, False), loadavg_start=load, size=a.size, resolution=a.resolution,
                   spp=a.spp, rounds=a.rounds, rows=rows,
                   timing="median over rounds of warm mi.render + dr.eval + dr.sync_thread, interleaved "
-                         "single scatter / baked / stochastic / trilinear in one process; wall (ratio) and process CPU "
-                         "time (cpu_ratio)")
+                         "single scatter / baked / stochastic / trilinear / direct in one process; wall (ratio) and "
+                         "process CPU time (cpu_ratio)")
     write_results("grid_gather", result)
     chart(result)
 

@@ -6,7 +6,9 @@ E = C·tau and the single-scattering source S_1 = a·tau·p·L·T_light (eq14) a
 the ladder's own terms (``terms.SingleScatter``: exact shadow feelers or the
 light cache, at full resolution); S_ms, the in-scattered radiance of two or
 more bounces (eq15), comes from a solver on a voxel grid and is looked up
-trilinearly (in expectation: ``grid_gather``):
+trilinearly (in expectation: ``grid_gather``). With ``direct = "grid"`` S_1 comes
+from the grid too (SHDOM's way: ``delta_m.source_moments`` with ``first``), so the
+march has no emitter sample and no shadow feeler. The solvers:
 
   ``dvr_zonal``               eq16, isotropic (``optical_models.solvers.zonal``)
   ``dvr_discrete_ordinates``  S_N sweeps, ``order`` N (``solvers.ordinates``)
@@ -146,6 +148,7 @@ class GridSolverIntegrator(SingleScatter):
         self.export = props.get("export", "")
         self.stochastic = read_choice(props, n, "gather", "stochastic", ("stochastic", "trilinear")) == "stochastic"
         self.view_baked = read_bool(props, self.name, "view_baked", True)
+        self.direct = read_choice(props, n, "direct", "exact", ("exact", "grid"))
         self.solution, self._state, self.radiance, self._grey = None, None, None, False
         self._view, self._gather, self._views = None, None, (None, None, None)
 
@@ -191,7 +194,7 @@ class GridSolverIntegrator(SingleScatter):
                 warnings.warn("integrator %s: the grid solve did not converge (%s)" % (self.name, solution.summary()))
         out = delta_m.source_moments(solution, gm if f else None, lights, self._phase,
                                      lambda d: sh_basis(d, self._sh_order), self._sh_order, fill_from_neighbours,
-                                     fine if f else None)
+                                     fine if f else None, self.direct == "grid")
         if not grey:
             return out
         nsh = (self._sh_order + 1) ** 2        # channel-major moments, light-major peaks (source_moments)
@@ -223,7 +226,7 @@ class GridSolverIntegrator(SingleScatter):
         from optical_models.solvers import delta_m
         self._sh_order = delta_m.stored_order(self._phase, self.angular()[1])
         self._truncation = delta_m.truncation(self._phase, self.angular()[0])
-        self._peaks = delta_m.peak_lights(self._lights) if self._truncation[0] else []
+        self._peaks = delta_m.peak_lights(self._lights) if self._truncation[0] or self.direct == "grid" else []
         self._channels = int(samples[0].shape[-1])
         self._full = np.asarray(self._radiance(*(jnp.asarray(np.array(v)) for v in samples)), np.float32)
         nc, nsh = self._channels, (self._sh_order + 1) ** 2
@@ -322,7 +325,8 @@ class GridSolverIntegrator(SingleScatter):
     def source(self, scene):
         radiance, bbox = self.solve_scene(scene)
         medium = self._medium(scene)
-        return _terms.add(super().source(scene), GridScatter(radiance, bbox, medium, self._texture_channels,
+        first = _terms.emission if self.direct == "grid" else super().source(scene)    # E + S_1, or E
+        return _terms.add(first, GridScatter(radiance, bbox, medium, self._texture_channels,
                                                              self._sh_order, self._peaks, self.stochastic,
                                                              bounded(scene, medium)))
 
@@ -337,8 +341,8 @@ class GridSolverIntegrator(SingleScatter):
         return m
 
     def to_string(self):
-        return "%s, resolution=%s, order=%s]" % (super().to_string()[:-1], self.resolution or "auto",
-                                                 self.order)
+        return "%s, resolution=%s, order=%s, direct=%s]" % (super().to_string()[:-1], self.resolution or "auto",
+                                                            self.order, self.direct)
 
 
 GRID_ROWS = """\
@@ -365,6 +369,14 @@ GRID_ROWS = """\
          the source toward the sensor once per texel and view, so each march sample fetches C values
          instead of the moments (``grid_gather``; its error is the angle a texel subtends at the
          sensor); false: the moments per sample (Default: true)
+     * - direct
+       - |string|
+       - The first scattering S_1: ``exact`` (the ``dvr_single_scatter`` term: an emitter sample and a
+         shadow feeler per march step, at full resolution) or ``grid`` (SHDOM's way: from the solve's
+         uncollided light, the point and directional lights' fluence from the 2x grid with the exact
+         phase function, the sky's radiance from S_N's ordinates (other solvers: its fluence,
+         isotropic); no feelers: the render costs ~0.12x ``dvr_single_scatter``,
+         ``benchmarks.grid_gather``) (Default: ``exact``)
      * - export
        - |string|
        - Write the multiply scattered radiance L_ms as a Mitsuba .vol to this path (Default: none)
@@ -392,7 +404,11 @@ alone 0.57, 0.57, 0.60, 0.12.
 
 **Where it fails.** Other emitters are refused in one line naming the emitter. One medium per scene, with null boundaries and no surface inside its bounding box (refused in one
 line naming the shape). Opaque surfaces outside the medium shadow S_1 (exact feelers) but not the
-grid's S_ms. Multiple scattering between surfaces and the medium is absent. The grid's error
+grid's S_ms, nor S_1 with ``direct = "grid"``. That S_1 is the lights' fluence averaged over a solver
+cell: as exact as the feelers where it is smooth over a cell (the isotropic cube of
+test_grid_integrators at 8³: relative L2 against dvr_multiple_mc 0.120-0.121 against 0.122-0.124;
+an HG cube at 16³, S8: 0.013 against 0.011), biased where the medium is structured below the grid
+(the smoke of ``benchmarks.grid_solvers``, S8 at 32³: 0.050 against 0.027). Multiple scattering between surfaces and the medium is absent. The grid's error
 (resolution, angular order) is in the module docstring and the README.
 """
 

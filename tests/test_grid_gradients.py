@@ -39,6 +39,15 @@ def test_gradients_through_the_solve(name):
     check_gradient(scene, KEY % "albedo", n_check=2, forward=name == "dvr_pn")
 
 
+def test_gradient_with_the_first_scattering_from_the_grid():
+    """``direct = "grid"``: S_1 from the solve's uncollided light, so the albedo and extinction reach
+    the light only through the solve (no shadow feelers); adjoint and forward mode still match finite
+    differences (P1, the scene of test_gradients_through_the_solve)."""
+    scene = grad_scene({"type": "dvr_pn", "resolution": 2, "quadrature": "exact", "direct": "grid"},
+                       random_medium(scale=3.0), env=False)
+    check_gradient(scene, KEY % "albedo", n_check=2)
+
+
 def test_detached_solve_fails_the_check(monkeypatch):
     """The solve's share of the albedo gradient is large in this scene: without it (L_ms held
     constant) the adjoint misses the finite difference (by 24-43% at resolution 4)."""

@@ -59,6 +59,42 @@ def test_grid_solver_adds_the_multiple_scattering(scene_and_reference, tmp_path,
     assert vol.data.shape[:3] == (8, 8, 8) and vol.data.min() >= 0 and vol.data.max() > 0
 
 
+@pytest.mark.parametrize("name,params", SOLVERS)
+def test_first_scattering_from_the_grid(scene_and_reference, name, params):
+    """``direct = "grid"``: S_1 from the solve's uncollided light (SHDOM's way) instead of the exact
+    feelers, so the march has no emitter sample and no shadow feeler (E and the grid term only).
+    The isotropic cube of test_grid_solver_adds_the_multiple_scattering (the unscaled path, f = 0:
+    the sun's fluence as the peak term), same resolution and spp, same bound 0.15 against
+    dvr_multiple_mc; deterministic (fixed seeds). Measured 0.121 (zonal), 0.120 (S4), 0.120 (P1), against
+    0.124, 0.122, 0.124 with the exact feelers; with the grid's uncollided light left out 0.44-0.46."""
+    from integrators import terms
+    scene, ref = scene_and_reference
+    solver = mi.load_dict(dict({"type": name, "resolution": 8, "direct": "grid"}, **params))
+    image = np.array(mi.render(scene, integrator=solver, spp=2))
+    assert solver.marcher(scene).source.terms[0] is terms.emission
+    assert rel_err(image, ref) < 0.15, rel_err(image, ref)
+
+
+def test_first_scattering_of_a_sky_from_the_ordinates():
+    """S4 with ``direct = "grid"`` on an HG cube (g = 0.5) under a sun and a sky: the sky's first
+    scattering comes from its uncollided radiance in the solve's ordinates (moments to l = 2), the
+    sun's from its scaled uncollided fluence with the exact phase function. Against dvr_multiple_mc
+    at 1024 spp, 12x12, 8³: measured 0.045 against 0.050 with the exact feelers and single
+    scattering's 0.50, and 0.20 with the sky's uncollided radiance left out; deterministic (fixed seeds)."""
+    scene = mi.load_dict({
+        "type": "scene", "sky": {"type": "constant", "radiance": 0.5},
+        "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0],
+                                                                          up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}}},
+        "box": {"type": "cube", "bsdf": {"type": "null"},
+                "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9, "phase": {"type": "hg", "g": 0.5}}},
+        "sun": {"type": "directional", "direction": [0.3, -1, -0.4], "irradiance": 2.0}})
+    ref = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_multiple_mc"}), spp=1024, seed=3))
+    image = np.array(mi.render(scene, integrator=mi.load_dict(
+        {"type": "dvr_discrete_ordinates", "order": 4, "resolution": 8, "direct": "grid"}), spp=16, seed=1))
+    assert rel_err(image, ref) < 0.07, rel_err(image, ref)
+
+
 def test_solution_cached_until_parameters_change(scene_and_reference):
     scene, _ = scene_and_reference
     zonal = mi.load_dict({"type": "dvr_zonal", "resolution": 6})
@@ -244,7 +280,7 @@ def test_every_solver_parameter_in_the_table_is_read():
     values = dict(step_size=0.1, quadrature="linear", jitter=True, rr_threshold=0.01, max_steps=10, surfaces="black",
                   max_depth=2, rr_depth=3, shadows=False, shadow_mode="cache", cache_resolution=8, resolution="4 4 2",
                   max_cells=64, export="", tol=1e-3, max_iter=20, emitter_samples=4, gather="trilinear", stop="max",
-                  directions="product", view_baked=False, accelerate="none")
+                  directions="product", view_baked=False, accelerate="none", direct="grid")
     orders = {"dvr_zonal": None, "dvr_discrete_ordinates": 2, "dvr_pn": 3}
     methods = {"dvr_zonal": "gmres", "dvr_discrete_ordinates": "source_iteration", "dvr_pn": None}
     for cls in (grid_solvers.Zonal, grid_solvers.DiscreteOrdinates, grid_solvers.SphericalHarmonics):
@@ -255,6 +291,7 @@ def test_every_solver_parameter_in_the_table_is_read():
         assert set(names) <= set(given), (cls.name, names)
         assert ("order" in names) == (orders[cls.name] is not None), (cls.name, names)
         assert ("method" in names) == (methods[cls.name] is not None), (cls.name, names)
+        assert integrator.direct == "grid", cls.name
 
 
 @pytest.mark.parametrize("name,params", SOLVERS + [("dvr_single_scatter", None)])

@@ -28,6 +28,12 @@ S_N projects its collided ordinates radiance (the LQn sets integrate Y_lm·Y_l'm
 l = N/2, measured, so L_s <= N/2); P-N has c_00 from the collided fluence and c_1m = Y_1m(J_c)
 from its collided net flux (the P1 form); zonal has c_00 only. The uniform sky's part of the
 difference is kept isotropic (Y_00·(phi'_sky - phi_sky)).
+
+With ``first`` (the integrators' ``direct = "grid"``, SHDOM's way) the grid supplies S_1 as well
+and the march computes no first scattering: c_lm then also projects the sky's uncollided radiance
+of the scaled solve (S_N: its ordinates; P-N and zonal: its fluence, into c_00), and each point
+or directional light's peak term is phi'_d itself, so a·sigma_t·p(ω, ω_j)·phi'_d is its first
+scattering plus the light the scaled problem moved into the forward peak.
 """
 import jax
 import jax.numpy as jnp
@@ -97,12 +103,14 @@ def sh_polynomial(basis, l, normal):
     return mono(normal, jnp) @ jnp.asarray(coef, jnp.float32)
 
 
-def collided_moments(solution, real, lights, basis, order, fill, real_fine=None):
+def collided_moments(solution, real, lights, basis, order, fill, real_fine=None, first=False):
     """(c_lm [z, y, x, C, (order+1)²] of the module docstring, peak [z, y, x, C, J]: phi'_d - phi_d
     of the J ``peak_lights``) for ``solution`` (a solve of the scaled medium) and the ``real``
-    (unscaled) GridMedium, None when the solve was not scaled (f = 0; then J = 0); ``real_fine``: the
-    real medium on the finer grid the solve took its first-collision source from (phi_d then from it,
-    ``first_collision.lights``).
+    (unscaled) GridMedium, None when the solve was not scaled (f = 0; then J = 0 unless ``first``);
+    ``real_fine``: the real medium on the finer grid the solve took its first-collision source from
+    (phi_d then from it, ``first_collision.lights``). ``first``: the first scattering too (S_1 from
+    the grid): the sky's uncollided light in c_lm (S_N: its ordinates; the other solvers: its
+    fluence, isotropic) and phi'_d itself as the peak of every point and directional light.
     ``basis(dirs [R, 3]) -> [R, (order+1)²]``; ``fill(values, valid)`` gives cells without
     scatterers their neighbours' values."""
     m = solution.medium
@@ -110,12 +118,12 @@ def collided_moments(solution, real, lights, basis, order, fill, real_fine=None)
     nsh = (order + 1) ** 2
     scat = m.albedo * m.sigma_t
     valid = jax.lax.stop_gradient(scat > 1e-6 * jnp.maximum(jnp.max(scat), 1e-30))
-    s_ms = jnp.maximum(solution.scatter - solution.direct - solution.sky, 0.0)
+    s_ms = jnp.maximum(solution.scatter - solution.direct - (0.0 if first else solution.sky), 0.0)
     c0 = Y00 * 4 * np.pi * jnp.where(valid, s_ms / jnp.where(valid, scat, 1.0), 0.0)
     c0 = c0.reshape(n, nc)
     higher = jnp.zeros((n, nc, nsh - 1), c0.dtype)
     if order > 0 and solution.radiance is not None:                    # S_N: project the ordinates
-        psi = solution.radiance - solution.info.get("sky_radiance", 0.0)
+        psi = solution.radiance - (0.0 if first else solution.info.get("sky_radiance", 0.0))
         B = basis(np.asarray(solution.directions))[:, 1:nsh] * np.asarray(solution.weights)[:, None]
         higher = jnp.einsum("km,knc->ncm", jnp.asarray(B, jnp.float32), psi.reshape(psi.shape[0], n, nc))
     elif order > 0 and solution.flux_ms is not None:                   # P-N: c_1m = Y_1m(J_c)
@@ -130,16 +138,18 @@ def collided_moments(solution, real, lights, basis, order, fill, real_fine=None)
                 higher = higher.at[..., l * l - 1:(l + 1) ** 2 - 1].set(f.reshape(n, nc)[..., None] * y[:, None, :])
     c = jnp.concatenate([c0[..., None], higher], -1)
     peaks = []
-    if real is not None:                                               # scaled: the forward-peak light
+    if real is not None or first:       # scaled: the forward-peak light; first: all the uncollided light
         local, sky = grid.split_lights(lights)
         exact = len(peak_lights(lights)) > 0
-        for (d, phi_s), (_, phi_r) in zip(solution.direct_components, first_collision.lights(real, local, real_fine).components):
+        unscattered = [0.0] * len(local) if first else [
+            phi for _, phi in first_collision.lights(real, local, real_fine).components]
+        for (d, phi_s), phi_r in zip(solution.direct_components, unscattered):
             if exact:
                 peaks.append((phi_s - phi_r).reshape(n, nc))
             else:
                 B = jnp.asarray(basis(_directions(d))[:, :nsh], jnp.float32)        # [1 or N, nsh]
                 c = c + (phi_s - phi_r)[..., None] * B[:, None, :]
-        if sky is not None:
+        if sky is not None and not first:
             phi_sky = 4 * np.pi * jnp.where(valid, solution.sky / jnp.where(valid, scat, 1.0), 0.0)
             d_sky = phi_sky - grid.sky_fluence(real, sky)
             c = c.at[..., 0].add(Y00 * d_sky.reshape(n, nc))
@@ -151,11 +161,12 @@ def collided_moments(solution, real, lights, basis, order, fill, real_fine=None)
     return both[..., :nsh], both[..., nsh:]
 
 
-def source_moments(solution, real, lights, phase, basis, order, fill, real_fine=None):
+def source_moments(solution, real, lights, phase, basis, order, fill, real_fine=None, first=False):
     """The gather's field [z, y, x, C·(order+1)² + C·J]: first g_l·c_lm (channel-major), then
     phi'_d - phi_d of the J ``peak_lights`` (light-major):
-    S_ms(X, ω) = a·sigma_t·(Σ_k v[c·n_sh + k]·Y_k(ω) + Σ_j p(ω, ω_j)·v[C·n_sh + j·C + c])."""
-    c, peak = collided_moments(solution, real, lights, basis, order, fill, real_fine)
+    S_ms(X, ω) = a·sigma_t·(Σ_k v[c·n_sh + k]·Y_k(ω) + Σ_j p(ω, ω_j)·v[C·n_sh + j·C + c]);
+    ``first``: S_1 + S_ms (``collided_moments``)."""
+    c, peak = collided_moments(solution, real, lights, basis, order, fill, real_fine, first)
     g = grid.legendre_moments(phase, order)
     gl = np.concatenate([np.full(2 * l + 1, g[l]) for l in range(order + 1)])
     c = c * jnp.asarray(gl, jnp.float32)
