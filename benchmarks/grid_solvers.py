@@ -153,7 +153,7 @@ EQUAL_ERROR = {"scenes": {"cube": "HG cube: dvr sigma_t 1.5 over [-1, 1]^3 (opti
                "mc_spp": (16, 256, 1024)}
 
 
-def equal_error(name, size, spp_ref, spp, log):
+def equal_error(name, size, spp_ref, spp, log, direct="exact"):
     """S8 at 32³ against dvr_multiple_mc at equal relative L2 error, both measured in this run: the grid's
     error e_g (reference noise removed) at ``spp``, its time solve_s + a warm render's; MC's warm time and
     error at each of mc_spp, and MC's time for e_g from its largest-spp point, t·(e_mc/e_g)² (MC noise
@@ -167,13 +167,15 @@ def equal_error(name, size, spp_ref, spp, log):
     tol-1e-6 GMRES solve the gather's moments are off by 0.35% (cube, source iteration, 8 sweeps) in
     relative L2 (``solvers/ordinates.py``); on the smoke (probe rho 0.67 > 0.6: DSA-preconditioned
     GMRES, 12 sweeps + matvecs) the collided radiance by 0.05% and the in-scattered source S by 0.23%
-    (source iteration, 23 sweeps, before DSA: 0.18% and 1.1%), where the images' errors are ~1.6% and ~2.6%."""
+    (source iteration, 23 sweeps, before DSA: 0.18% and 1.1%), where the images' errors are ~1.6% and ~2.6%.
+    ``direct``: the grid's S_1 (``exact`` feelers or ``grid``, from the solve)."""
     import mitsuba as mi
     scene = cube_scene(size, 1.5, {"type": "hg", "g": 0.5}) if name == "cube" else smoke_scene(size)
     log("scene %s" % name)
     ref, refinfo = reference(scene, spp_ref, log)
     noise = refinfo["noise_rel_l2"]
     model, params = EQUAL_ERROR["grid"]
+    params = dict(params, direct=direct)
     integ = mi.load_dict(dict(type=model, **params))
     again = mi.load_dict(dict(type=model, **params))
     with warnings.catch_warnings():
@@ -260,6 +262,8 @@ def main(argv=None):
     ap.add_argument("--spp-ref", type=int, default=16384)
     ap.add_argument("--spp", type=int, default=64, help="spp of each of the two grid-solver and single-scatter renders")
     ap.add_argument("--scenes", default="cube,smoke")
+    ap.add_argument("--direct", default="exact", choices=("exact", "grid"),
+                    help="--equal-error: the grid's S_1; rows of 'grid' are written as '<scene> direct grid'")
     ap.add_argument("--equal-error", action="store_true", help="only the S8-32³ vs MC equal-error run (EQUAL_ERROR), "
                     "written to results/grid_solvers_equal_error.json")
     a = ap.parse_args(argv)
@@ -269,7 +273,8 @@ def main(argv=None):
         meta = bench.bench_metadata(a.size, False)
         import optical_models.solvers  # noqa: F401  (configures the persistent JAX cache)
         meta.update(jax_cache_entries=_jax_cache_entries())
-        meta.update(scenes={n: dict(equal_error(n, a.size, a.spp_ref, a.spp, print), spp_ref=a.spp_ref)
+        suffix = "" if a.direct == "exact" else " direct grid"
+        meta.update(scenes={n + suffix: dict(equal_error(n, a.size, a.spp_ref, a.spp, print, a.direct), spp_ref=a.spp_ref)
                             for n in a.scenes.split(",")})
         path = pathlib.Path(__file__).parent / "results" / "grid_solvers_equal_error.json"
         old = json.loads(path.read_text()) if path.exists() else {}
