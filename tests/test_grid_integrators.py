@@ -213,6 +213,7 @@ def construct(cls, **values):
     ("SphericalHarmonics", "method", "gmres", "unknown or inapplicable parameter 'method'"),
     ("Zonal", "method", "newton", "'method': 'newton' is not one of auto, fixed_point, gmres"),
     ("DiscreteOrdinates", "accelerate", "cg", "'accelerate': 'cg' is not one of dsa, none"),
+    ("SphericalHarmonics", "direct", "feelers", "'direct': 'feelers' is not one of exact, grid"),
     ("DiscreteOrdinates", "tol", -1.0, "'tol': -1.0 must be a finite number > 0 and <= 0.5"),
     ("Zonal", "tol", float("nan"), "'tol': nan must be"),
     ("SphericalHarmonics", "max_iter", 0, "'max_iter': 0 must be an integer >= 1"),
