@@ -36,6 +36,7 @@ Where the ray goes on (``next_direction``), as volpath counts depth:
 """
 import drjit as dr
 import mitsuba as mi
+from mitsuba.ad.integrators.common import mis_weight
 
 from . import terms as _terms
 
@@ -140,12 +141,6 @@ def unlit_draws(sampler):
     sampler.next_2d(off)
     sampler.next_1d(off)
     sampler.next_2d(off)
-
-
-def mis_weight(a, b):
-    """Power heuristic a²/(a² + b²), 0 where a = 0 (as volpath's)."""
-    a2 = a * a
-    return dr.select(a > 0, a2 / (a2 + b * b), 0)
 
 
 def next_direction(sampler, si, bsdf, d, depth, hit, follow):
