@@ -407,8 +407,11 @@ line naming the shape). Opaque surfaces outside the medium shadow S_1 (exact fee
 grid's S_ms, nor S_1 with ``direct = "grid"``. That S_1 is the lights' fluence averaged over a solver
 cell: as exact as the feelers where it is smooth over a cell (the isotropic cube of
 test_grid_integrators at 8³: relative L2 against dvr_multiple_mc 0.120-0.121 against 0.122-0.124;
-an HG cube at 16³, S8: 0.013 against 0.011), biased where the medium is structured below the grid
-(the smoke of ``benchmarks.grid_solvers``, S8 at 32³: 0.050 against 0.027). Multiple scattering between surfaces and the medium is absent. The grid's error
+an HG cube at 16³, S8: 0.013 against 0.011; the MCML and DISORT 1 thin slabs within 0.3% of the
+feelers' values), biased where the medium is structured below the grid (the smoke of
+``benchmarks.grid_solvers``, S8 at 32³: 0.050 against 0.027) and where a light crosses cells of large
+slant optical depth (DISORT 1 thick, mu0 = 0.1, nz 64, S8: R(mu = 0.1) -43%, R(mu = 1) -7.2%, against
+-4.0% and -2.6%: the lit layer's fluence falls e^-5 across a cell; use ``exact`` there). Multiple scattering between surfaces and the medium is absent. The grid's error
 (resolution, angular order) is in the module docstring and the README.
 """
 
