@@ -68,6 +68,8 @@ from . import media as _media
 from . import terms as _terms
 from .grid_gather import GridScatter, camera_view
 from .grid_scene import EMITTER_SAMPLES, MAX_CELLS, bounded, fine_samples, parse_resolution, phase_spec, refuse_opaque_inside, scene_lights
+
+LOCAL_SAMPLED = {"AreaLight", "SpotLight"}     # emitters the solve sees as point lights sampled from the centre
 from .ladder import SINGLE_SCATTER_ROWS, SingleScatter, plugin_doc
 from .params import read_bool, read_choice, read_number, register_integrator
 
@@ -222,6 +224,11 @@ class GridSolverIntegrator(SingleScatter):
             samples, self._geometry = fine_samples(scene, medium, self.resolution)
         center = np.array(self._geometry[2].center(), np.float64).reshape(-1)
         self._lights = scene_lights(scene, self.name, center, self.emitter_samples)
+        local = sorted({e.class_name() for e in scene.emitters()} & LOCAL_SAMPLED)
+        if self.direct == "grid" and local:
+            warnings.warn("integrator %s: direct = 'grid' takes the first scattering of the %s from sampled "
+                          "point lights, which miss the emitter's cosine and falloff across the medium; "
+                          "direct = 'exact' samples them exactly" % (self.name, " and ".join(local)))
         self._phase = phase_spec(medium)
         from optical_models.solvers import delta_m
         self._sh_order = delta_m.stored_order(self._phase, self.angular()[1])
@@ -408,7 +415,10 @@ grid's S_ms, nor S_1 with ``direct = "grid"``. That S_1 is the lights' fluence a
 cell: as exact as the feelers where it is smooth over a cell (the isotropic cube of
 test_grid_integrators at 8³: relative L2 against dvr_multiple_mc 0.120-0.121 against 0.122-0.124;
 an HG cube at 16³, S8: 0.013 against 0.011; the MCML and DISORT 1 thin slabs within 0.3% of the
-feelers' values), biased where the medium is structured below the grid (the smoke of
+feelers' values), biased for area and spot lights (their solver lights' approximation, which the exact S_1 does not
+share: zonal / S4 at 8³, relative L2 against dvr_multiple_mc, area 0.115 / 0.117 against 0.078 / 0.080,
+spot 0.384 / 0.382 against 0.153 / 0.152; a warning says so; envmaps and directional lights match the
+feelers), where the medium is structured below the grid (the smoke of
 ``benchmarks.grid_solvers``, S8 at 32³: 0.050 against 0.027) and where a light crosses cells of large
 slant optical depth (DISORT 1 thick, mu0 = 0.1, nz 64, S8: R(mu = 0.1) -43%, R(mu = 1) -7.2%, against
 -4.0% and -2.6%: the lit layer's fluence falls e^-5 across a cell; use ``exact`` there). Multiple scattering between surfaces and the medium is absent. The grid's error

@@ -275,6 +275,28 @@ def test_sampled_emitters_add_the_multiple_scattering(light):
     assert e_grid < 0.5 * e_single, (e_single, e_grid)
 
 
+def test_first_scattering_from_the_grid_warns_for_sampled_local_emitters():
+    """direct = 'grid' with a spot light: its S_1 comes from the sampled point light (no falloff across the
+    medium: zonal / S4 at 8³, relative L2 against dvr_multiple_mc 0.38 against 0.15 with direct = 'exact'),
+    so a one-line warning names it; direct = 'exact' renders it without that warning."""
+    import sys
+    import warnings
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    from benchmarks.grid_emitters import lights
+    scene = mi.load_dict({
+        "type": "scene", "light": lights(T)["spot"],
+        "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0],
+                                                                          up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}},
+        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9}}})
+    for direct in ("grid", "exact"):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            mi.render(scene, integrator=mi.load_dict({"type": "dvr_zonal", "resolution": 6, "direct": direct}), spp=1)
+        named = [str(w.message) for w in caught if "takes the first scattering of the SpotLight" in str(w.message)]
+        assert len(named) == (direct == "grid") and all("\n" not in m for m in named), (direct, named)
+
+
 def test_every_solver_parameter_in_the_table_is_read():
     """Each solver's docstring table lists what it reads: all of its rows at valid values are accepted."""
     from integrators import grid_solvers, params
