@@ -386,7 +386,8 @@ GRID_ROWS = """\
          ``benchmarks.grid_gather``) (Default: ``exact``)
      * - export
        - |string|
-       - Write the multiply scattered radiance L_ms as a Mitsuba .vol to this path (Default: none)
+       - Write the multiply scattered radiance L_ms (with ``direct = "grid"``, the uncollided light
+         too) as a Mitsuba .vol to this path (Default: none)
      * - tol
        - |float|
        - Relative tolerance of the solve, in (0, 0.5] (Default: %s)
