@@ -21,14 +21,15 @@ L2 error  e(x) = ||x - y||_2 / ||y||_2  over all pixels and channels.
    (it is controlled by their step size, and tests hold it far below 1%).
 3. No rung within tolerance: the cheapest way to reach it. Monte Carlo's noise
    at ``probe_spp`` (e_mc = ||m1 - m2|| / sqrt(2) / ||y||, falling as 1/sqrt(spp),
-   bias 0) and its warm probe time per sample give its cost at the full film,
+   bias 0) and its warm probe time per sample (the lesser of two warm renders: one render
+   stalled by another process cannot flip the choice) give its cost at the full film,
    t_mc = t_probe/(pixels·spp)·pixels_film·probe_spp·(e_mc/tolerance)². Each grid
    candidate (S4 and S8 at 16 and 32 voxels, ``auto_grid``) has a predicted error
    e_ss·r from the probe's multiply scattered share e_ss and the medium's optical
    depth per cell, structure and anisotropy; those within tolerance are costed as
    solve (cells · directions · iterations) + gather (dvr_single_scatter's time at
    the spp its noise, measured by two 4-spp probes, needs within the rest of the
-   tolerance). The cheapest candidate wins.
+   tolerance; its time the lesser of two warm ones). The cheapest candidate wins.
 The probe costs a few percent of a full render; the choice, the predicted errors
 and the costs are kept in a ``Choice`` and logged in one line.
 """
@@ -155,6 +156,7 @@ def choose(scene, tolerance=0.01, probe_size=32, probe_spp=64, seed=0, rung_para
     with _resized(scene, probe_size):
         probe_pixels = film_pixels(scene)
         (m0, _), (m1, t_mc) = (render(FULL[0], FULL[1], probe_spp, seed + i) for i in (0, 1))   # m1 warm
+        t_mc = min(t_mc, render(FULL[0], FULL[1], probe_spp, seed + 1)[1])
         s = [render(FULL[0], dict(FULL[1], max_depth=2), probe_spp, seed + i)[0] for i in (0, 1)]
         x = render(RUNGS[0][0], dict(rung_params), 1, seed)[0]
         norm2 = max(float(np.vdot(m0, m1)), 1e-30)
@@ -182,6 +184,7 @@ def choose(scene, tolerance=0.01, probe_size=32, probe_spp=64, seed=0, rung_para
                     grid[key] = (model, params, structure)
         if grid:            # the gather's noise and time: two dvr_single_scatter probes at 4 spp
             (g0, _), (g1, t_ss) = (render(RUNGS[1][0], dict(RUNGS[1][1]), 4, seed + 10 + i) for i in (0, 1))
+            t_ss = min(t_ss, render(RUNGS[1][0], dict(RUNGS[1][1]), 4, seed + 11)[1])
             e_g = float(np.sqrt(np.sum((g0 - g1) ** 2) / 2 / norm2))
             per_sample = auto_grid.GATHER_FACTOR * t_ss / (probe_pixels * 4) * pixels
             for key, (model, params, structure) in grid.items():

@@ -78,6 +78,27 @@ def test_small_film_keeps_monte_carlo():
     assert c.model == "dvr_multiple_mc" and any("ordinates" in k for k in c.costs), c
 
 
+def test_a_stalled_probe_render_does_not_flip_the_choice(monkeypatch):
+    """The small-film case of test_small_film_keeps_monte_carlo with Monte Carlo's warm probe render
+    stalled by 0.6 s (as another process can stall it on a shared machine): its predicted cost would
+    then be ~3.5 s, above the grid's 3.1 s (one .ci/run saw the choice flip so); the probe takes the
+    lesser of two warm renders, and the choice stays dvr_multiple_mc."""
+    import time
+    from integrators import auto
+    calls, render = [], auto.mi.render
+
+    def stalled(*args, **kwargs):
+        calls.append(1)
+        image = render(*args, **kwargs)
+        if len(calls) == 2:                 # the first warm Monte Carlo probe render
+            auto.dr.eval(image)
+            time.sleep(0.6)
+        return image
+    monkeypatch.setattr(auto.mi, "render", stalled)
+    c = choose(cube_scene(2.0, 0.9, size=16, sky=0, emission=0), tolerance=0.1, **PROBE)
+    assert c.model == "dvr_multiple_mc", c
+
+
 def test_structured_medium_keeps_monte_carlo():
     """Random voxels (64³, sigma_t uniform in [0, 4]) on a 2048² film: the structure the 16³/32³
     grid cannot hold puts every grid candidate's predicted error above 0.02 (measured 0.034-0.069
