@@ -20,7 +20,8 @@ DEFAULT_RESOLUTION = 16   # the largest grid with dense zonal form factors
 MAX_CELLS = 64 ** 3       # default budget of solver voxels (``max_cells``)
 EMITTER_SAMPLES = 64      # solver lights per area light or envmap (``emitter_samples``)
 DIRECT_EMITTERS = ("DirectionalEmitter", "PointLight", "ConstantBackgroundEmitter")   # solver lights as they are
-SAMPLED_EMITTERS = ("AreaLight", "SpotLight", "EnvironmentMapEmitter")
+POINT_SAMPLED = ("AreaLight", "SpotLight")      # sampled as point lights from the medium's centre
+SAMPLED_EMITTERS = POINT_SAMPLED + ("EnvironmentMapEmitter",)
 
 
 def _numpy(value):

@@ -67,9 +67,8 @@ from optical_models.errors import InputError
 from . import media as _media
 from . import terms as _terms
 from .grid_gather import GridScatter, camera_view
-from .grid_scene import EMITTER_SAMPLES, MAX_CELLS, bounded, fine_samples, parse_resolution, phase_spec, refuse_opaque_inside, scene_lights
-
-LOCAL_SAMPLED = {"AreaLight", "SpotLight"}     # emitters the solve sees as point lights sampled from the centre
+from .grid_scene import (EMITTER_SAMPLES, MAX_CELLS, POINT_SAMPLED, bounded, fine_samples, parse_resolution,
+                         phase_spec, refuse_opaque_inside, scene_lights)
 from .ladder import SINGLE_SCATTER_ROWS, SingleScatter, plugin_doc
 from .params import read_bool, read_choice, read_number, register_integrator
 
@@ -224,7 +223,7 @@ class GridSolverIntegrator(SingleScatter):
             samples, self._geometry = fine_samples(scene, medium, self.resolution)
         center = np.array(self._geometry[2].center(), np.float64).reshape(-1)
         self._lights = scene_lights(scene, self.name, center, self.emitter_samples)
-        local = sorted({e.class_name() for e in scene.emitters()} & LOCAL_SAMPLED)
+        local = sorted({e.class_name() for e in scene.emitters()} & set(POINT_SAMPLED))
         if self.direct == "grid" and local:
             warnings.warn("integrator %s: direct = 'grid' takes the first scattering of the %s from sampled "
                           "point lights, which miss the emitter's cosine and falloff across the medium; "

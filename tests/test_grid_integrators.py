@@ -16,15 +16,31 @@ T = mi.ScalarTransform4f
 pytestmark = pytest.mark.skipif(not plugin_exists("dvr_zonal"), reason="zonal solver not available")
 
 
-def cube(sigma_t=2.0, albedo=0.9, medium=None, size=12):
-    return mi.load_dict({
-        "type": "scene",
+def cube(sigma_t=2.0, albedo=0.9, medium=None, size=12, sky=None):
+    """A cube of medium under a sun (and a constant ``sky`` radiance), seen from (0, 0, 4)."""
+    scene = {"type": "scene"}
+    if sky is not None:
+        scene["sky"] = {"type": "constant", "radiance": sky}
+    return mi.load_dict(dict(scene, **{
         "sensor": {"type": "perspective", "fov": 40,
                    "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
                    "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"}}},
         "box": {"type": "cube", "bsdf": {"type": "null"},
                 "interior": medium or {"type": "dvr", "id": "m", "sigma_t": sigma_t, "albedo": albedo}},
-        "sun": {"type": "directional", "direction": [0.3, -1, -0.4], "irradiance": 2.0}})
+        "sun": {"type": "directional", "direction": [0.3, -1, -0.4], "irradiance": 2.0}}))
+
+
+def sampled_emitter_cube(light):
+    """The 8x8 cube of optical depth 4 under one of benchmarks.grid_emitters' ``lights`` (area, spot, ...)."""
+    import sys
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    from benchmarks.grid_emitters import lights
+    return mi.load_dict({
+        "type": "scene", "light": lights(T)[light],
+        "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0],
+                                                                          up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}},
+        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9}}})
 
 
 def rel_err(x, ref):
@@ -81,14 +97,7 @@ def test_first_scattering_of_a_sky_from_the_ordinates():
     sun's from its scaled uncollided fluence with the exact phase function. Against dvr_multiple_mc
     at 1024 spp, 12x12, 8³: measured 0.045 against 0.050 with the exact feelers and single
     scattering's 0.50, and 0.20 with the sky's uncollided radiance left out; deterministic (fixed seeds)."""
-    scene = mi.load_dict({
-        "type": "scene", "sky": {"type": "constant", "radiance": 0.5},
-        "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0],
-                                                                          up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}}},
-        "box": {"type": "cube", "bsdf": {"type": "null"},
-                "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9, "phase": {"type": "hg", "g": 0.5}}},
-        "sun": {"type": "directional", "direction": [0.3, -1, -0.4], "irradiance": 2.0}})
+    scene = cube(medium={"type": "dvr", "sigma_t": 2.0, "albedo": 0.9, "phase": {"type": "hg", "g": 0.5}}, sky=0.5)
     ref = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_multiple_mc"}), spp=1024, seed=3))
     image = np.array(mi.render(scene, integrator=mi.load_dict(
         {"type": "dvr_discrete_ordinates", "order": 4, "resolution": 8, "direct": "grid"}), spp=16, seed=1))
@@ -259,15 +268,7 @@ def test_sampled_emitters_add_the_multiple_scattering(light):
     benchmarks/grid_emitters.py (zonal 8³, 12x12, MC 1024 spp, reference noise ~0.03): relative L2
     single scattering 0.57 / 0.60, zonal 0.078 / 0.16 (area / spot; directional light 0.041). Here
     zonal 6³ against MC at 256 spp (noise ~0.07): the grid must at least halve single scattering's error."""
-    import sys
-    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
-    from benchmarks.grid_emitters import lights
-    scene = mi.load_dict({
-        "type": "scene", "light": lights(T)[light],
-        "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0],
-                                                                          up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}},
-        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9}}})
+    scene = sampled_emitter_cube(light)
     ref = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_multiple_mc"}), spp=256, seed=3))
     single = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_single_scatter"}), spp=16))
     grid = np.array(mi.render(scene, integrator=mi.load_dict({"type": "dvr_zonal", "resolution": 6}), spp=16))
@@ -279,16 +280,8 @@ def test_first_scattering_from_the_grid_warns_for_sampled_local_emitters():
     """direct = 'grid' with a spot light: its S_1 comes from the sampled point light (no falloff across the
     medium: zonal / S4 at 8³, relative L2 against dvr_multiple_mc 0.38 against 0.15 with direct = 'exact'),
     so a one-line warning names it; direct = 'exact' renders it without that warning."""
-    import sys
     import warnings
-    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
-    from benchmarks.grid_emitters import lights
-    scene = mi.load_dict({
-        "type": "scene", "light": lights(T)["spot"],
-        "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0],
-                                                                          up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}},
-        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "dvr", "sigma_t": 2.0, "albedo": 0.9}}})
+    scene = sampled_emitter_cube("spot")
     for direct in ("grid", "exact"):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
