@@ -66,11 +66,27 @@ def cube_scene(size, sigma_t=2.0, phase=None, albedo=ALBEDO):
         "sun": SUN})
 
 
-def smoke_scene(size):
+def piecewise_constant(vol, cells, sub=8, repeat=4):
+    """``vol`` made constant on cells³ blocks of its bbox (each the mean of sub³ nearest-voxel samples),
+    stored with ``repeat`` voxels per block and axis, so that a grid solve at ``cells`` voxels holds the
+    medium exactly (the dvr medium interpolates trilinearly; the solver's 2x sub-cell samples then fall
+    between equal voxels)."""
+    import dataclasses
+    idx = [np.minimum(((np.arange(cells * sub) + 0.5) / (cells * sub) * n).astype(int), n - 1) for n in vol.data.shape[:3]]
+    block = vol.data[np.ix_(*idx)].astype(np.float64).reshape(cells, sub, cells, sub, cells, sub).mean((1, 3, 5))
+    for axis in range(3):
+        block = np.repeat(block, repeat, axis)
+    return dataclasses.replace(vol, data=block.astype(np.float32), spacing=tuple(vol.extent / (cells * repeat)))
+
+
+def smoke_scene(size, cells=None):
+    """The smoke scene; ``cells``: its extinction made constant on cells³ blocks (``piecewise_constant``)."""
     import mitsuba as mi
     import optical_models as om
     vol = scenes.smoke_density()
     vol.data *= np.float32(SMOKE_TAU / scenes.SMOKE_TAU)
+    if cells:
+        vol = piecewise_constant(vol, cells)
     sun = dict(SUN, direction=scenes._unit_normalised(SUN["direction"]))
     d = om.scene_for_volume(vol, None, width=size, height=size, light=sun)
     d.pop("background", None)

@@ -72,6 +72,7 @@ from .grid_scene import (EMITTER_SAMPLES, MAX_CELLS, POINT_SAMPLED, bounded, fin
 from .ladder import SINGLE_SCATTER_ROWS, SingleScatter, plugin_doc
 from .params import read_bool, read_choice, read_number, register_integrator
 
+THICK_SHARE = 0.25     # _warn_thick: the share of first scattering in thick cells it warns above
 
 
 def _state(scene):
@@ -193,6 +194,7 @@ class GridSolverIntegrator(SingleScatter):
             self.solution = solution
             if not solution.converged:
                 warnings.warn("integrator %s: the grid solve did not converge (%s)" % (self.name, solution.summary()))
+            self._warn_thick(solution)
         out = delta_m.source_moments(solution, gm if f else None, lights, self._phase,
                                      lambda d: sh_basis(d, self._sh_order), self._sh_order, fill_from_neighbours,
                                      fine if f else None, self.direct == "grid")
@@ -200,6 +202,17 @@ class GridSolverIntegrator(SingleScatter):
             return out
         nsh = (self._sh_order + 1) ** 2        # channel-major moments, light-major peaks (source_moments)
         return jnp.concatenate([jnp.tile(out[..., :nsh], nc), jnp.repeat(out[..., nsh:], nc, axis=-1)], -1)
+
+    def _warn_thick(self, solution):
+        """One line when more than THICK_SHARE of the first scattering falls in cells of optical depth
+        > grid.THICK_CELL (``grid.first_scattering_depth``): their mean radiance misstates S_ms."""
+        from optical_models.solvers import grid
+        tau_first, share, tau_max = grid.first_scattering_depth(solution)
+        if share > THICK_SHARE:
+            warnings.warn("integrator %s: %.0f%% of the first scattering falls in cells of optical depth > %g "
+                          "(up to %.3g): the cells' mean radiance misstates S_ms there (S8 on a homogeneous cube, "
+                          "cells of depth 2 / 4: x0.69 / x0.31 of Monte Carlo's, benchmarks/grid_thick_cells.py); "
+                          "a finer resolution lowers it" % (self.name, 100 * share, grid.THICK_CELL, tau_max))
 
     def _solved(self, scene):
         """Whether the cached solve is of this scene's current parameter values; if so, the state

@@ -290,6 +290,23 @@ def test_first_scattering_from_the_grid_warns_for_sampled_local_emitters():
         assert len(named) == (direct == "grid") and all("\n" not in m for m in named), (direct, named)
 
 
+def test_thick_cells_warn_in_one_line():
+    """A cube of cells of optical depth 2 (sigma_t 8 at 8³ over [-1, 1]^3: all of its first scattering in
+    thick cells) warns in one line that names the share and the deepest cell; cells of depth 0.5 do not
+    (benchmarks/grid_thick_cells.py: S8 S_ms x0.69 of Monte Carlo's at cell depth 2)."""
+    import warnings
+    for sigma_t, expect in ((8.0, "100% of the first scattering falls in cells of optical depth > 1 (up to 2)"),
+                            (2.0, None)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            mi.render(cube(sigma_t, size=8), integrator=mi.load_dict({"type": "dvr_zonal", "resolution": 8}), spp=1)
+        thick = [str(w.message) for w in caught if "cells of optical depth" in str(w.message)]
+        if expect is None:
+            assert thick == [], thick
+        else:
+            assert len(thick) == 1 and expect in thick[0] and "\n" not in thick[0], thick
+
+
 def test_every_solver_parameter_in_the_table_is_read():
     """Each solver's docstring table lists what it reads: all of its rows at valid values are accepted."""
     from integrators import grid_solvers, params

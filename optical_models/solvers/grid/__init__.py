@@ -25,10 +25,11 @@ so the solvers write ``grid.GridMedium``, ``grid.direct_fluence`` ...
 from .fluence import (DirectField, direct_fluence, escape_probability, fibonacci_sphere, first_collision_slopes,
                       line_escape, sky_fluence)
 from .medium import DirectionalLight, GridMedium, PointLight, Sky, block_mean, per_channel, split_lights
-from .solution import Solution, concrete, finish, legendre_moments, phase_eval
+from .solution import THICK_CELL, Solution, concrete, finish, first_scattering_depth, legendre_moments, phase_eval
 from .traversal import mean_chord, optical_depth, phi1, transmittance_from
 
 __all__ = ["DirectField", "direct_fluence", "escape_probability", "fibonacci_sphere", "first_collision_slopes", "line_escape",
            "sky_fluence", "DirectionalLight", "GridMedium", "PointLight", "Sky", "block_mean",
-           "per_channel", "split_lights", "Solution", "concrete", "finish", "legendre_moments", "phase_eval",
+           "per_channel", "split_lights", "THICK_CELL", "Solution", "concrete", "finish", "first_scattering_depth",
+           "legendre_moments", "phase_eval",
            "mean_chord", "optical_depth", "phi1", "transmittance_from"]

@@ -105,6 +105,24 @@ class Solution:
                 % (self.method, self.iterations, float(self.residual), bool(self.converged), self.solve_time))
 
 
+THICK_CELL = 1.0
+
+
+def first_scattering_depth(sol, thick=THICK_CELL):
+    """(tau_first, thick_share, tau_max) of a concrete solve: the optical depth of its cells (extinction
+    times the longest side) averaged with the weight of the first scattering each holds (``direct`` +
+    ``sky``, all channels), the share of that first scattering in cells deeper than ``thick``, and the
+    deepest cell. Cell-averaged moments misstate S_ms where the share is large (the collided radiance
+    falls steeply inside such cells; ``benchmarks/grid_thick_cells.py``). (0, 0, tau_max) with no light."""
+    m = sol.medium
+    tau = np.asarray(m.sigma_t, np.float64) * max(m.spacing)
+    first = np.broadcast_to(np.asarray(sol.direct, np.float64) + np.asarray(sol.sky, np.float64), tau.shape)
+    total = float(first.sum())
+    if not total > 0:
+        return 0.0, 0.0, float(tau.max())
+    return float((first * tau).sum() / total), float(first[tau > thick].sum() / total), float(tau.max())
+
+
 def concrete(x):
     return not isinstance(x, jax.core.Tracer)
 
