@@ -434,8 +434,14 @@ spot 0.384 / 0.382 against 0.153 / 0.152; a warning says so; envmaps and directi
 feelers), where the medium is structured below the grid (the smoke of
 ``benchmarks.grid_solvers``, S8 at 32³: 0.050 against 0.027) and where a light crosses cells of large
 slant optical depth (DISORT 1 thick, mu0 = 0.1, nz 64, S8: R(mu = 0.1) -43%, R(mu = 1) -7.2%, against
--4.0% and -2.6%: the lit layer's fluence falls e^-5 across a cell; use ``exact`` there). Multiple scattering between surfaces and the medium is absent. The grid's error
-(resolution, angular order) is in the module docstring and the README.
+-4.0% and -2.6%: the lit layer's fluence falls e^-5 across a cell; use ``exact`` there). Multiple scattering between surfaces and the medium is absent. Optically thick cells: S_ms is
+read from the cells' mean radiance, which in a cell of optical depth > 1 is not what lies near its
+lit faces, where the camera looks (``python -m benchmarks.grid_thick_cells``, S8 at 32³ on a
+homogeneous isotropic cube, albedo 0.9: S_ms x0.99 / x0.93 / x0.69 / x0.31 / x0.04 of
+dvr_multiple_mc's at cell depth 0.5 / 1 / 2 / 4 / 12; a finer grid helps slowly: sigma_t 64 at 16³ /
+32³ / 64³ x0.13 / x0.31 / x0.57); a one-line warning names the share of the first scattering in cells
+deeper than 1 when it exceeds 25%. The grid's error (resolution, angular order) is in the module
+docstring and the README.
 """
 
 
