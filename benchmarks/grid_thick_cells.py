@@ -13,11 +13,12 @@ what lies there. This script measures how far S_ms is off as the cells thicken, 
 ``smoke pc``      the same smoke made constant on the solver's 32³ cells (``piecewise_constant``), so
                   that the grid holds the medium exactly: what is left is the solver's own error.
 
-S_ms = image - ``dvr_single_scatter``'s image (E + S_1, same scene), for the reference and for the
-grid (S8, tol 3e-3, stop 'max', the equal-error settings). ratio = Σ S_ms(grid) / Σ S_ms(MC);
-rel_l2 = ||S_ms(grid) - S_ms(MC)|| / ||S_ms(MC)|| (the difference is the images' own, so single
-scattering's noise cancels) with the noise of both images (each from two independent halves)
-subtracted in quadrature. tau_first: the cells' optical depth (extinction times the longest
+S_ms(MC) = the image less ``dvr_multiple_mc`` at max_depth 2 (E + S_1 by Monte Carlo); S_ms(grid) = the
+grid's image (S8, tol 3e-3, stop 'max', the equal-error settings) less ``dvr_single_scatter``'s, whose
+march E + S_1 the grid renders (march_first = Σ E + S_1 of the march / Σ Monte Carlo's: the march's own
+error, which S_ms(grid) does not carry). ratio = Σ S_ms(grid) / Σ S_ms(MC); rel_l2 = ||S_ms(grid) -
+S_ms(MC)|| / ||S_ms(MC)|| with the noise of the three Monte Carlo and grid images (each from two
+independent halves) subtracted in quadrature. tau_first: the cells' optical depth (extinction times the longest
 side, of the delta-M scaled grid the solve sees) averaged with the weight of the first scattering
 they hold (``solution.direct``); thick_share: the share of that first scattering in cells of optical
 depth > 1 (what the grid solvers' warning reads).
@@ -68,23 +69,27 @@ def run_case(name, size, spp_ref, spp_single, spp_grid, log):
     from optical_models.solvers.grid import first_scattering_depth
     scene, res = case(name, size)
     ref, n_ref, t_ref = halves(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": -1}), spp_ref, (11, 12))
+    first, n_first, _ = halves(scene, mi.load_dict({"type": "dvr_multiple_mc", "max_depth": 2}), spp_ref, (13, 14))
     single, _, _ = halves(scene, mi.load_dict({"type": "dvr_single_scatter"}), spp_single, (5, 6))
     integ = mi.load_dict(dict(GRID, resolution="%d %d %d" % (res, res, res)))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         grid, n_grid, t_grid = halves(scene, integ, spp_grid, (7, 8))
-    ms_ref, ms_grid = ref - single, grid - single
+    ms_ref, ms_grid = ref - first, grid - single
     scale = np.linalg.norm(ms_ref)
-    noise = (n_ref ** 2 + n_grid ** 2) * (np.linalg.norm(ref) / scale) ** 2     # ms_grid - ms_ref = grid - ref
+    noise = ((n_ref * np.linalg.norm(ref)) ** 2 + (n_first * np.linalg.norm(first)) ** 2
+             + (n_grid * np.linalg.norm(grid)) ** 2) / scale ** 2
     err = np.linalg.norm(ms_grid - ms_ref) / scale
     tau_first, share, tau_max = first_scattering_depth(integ.solution)
     row = {"resolution": res, "cell_depth": tau_max, "tau_first": tau_first, "thick_share": share,
            "ratio": float(ms_grid.sum() / ms_ref.sum()), "rel_l2": float(np.sqrt(max(err * err - noise, 0.0))),
            "raw_rel_l2": float(err), "ms_share": float(ms_ref.sum() / ref.sum()), "spp_ref": spp_ref,
+           "march_first": float(single.sum() / first.sum()),
            "ref_s": t_ref, "grid_s": t_grid, "solve_s": float(integ.solution.solve_time),
            "warnings": sorted({str(w.message)[:200] for w in caught})}
-    log("%-13s %4d³ cells %5.2f  tau_first %5.2f  thick %.2f  S_ms share %.3f  ratio %.3f  rel_l2 %.3f  solve %.1f s%s"
-        % (name, res, tau_max, tau_first, share, row["ms_share"], row["ratio"], row["rel_l2"], row["solve_s"],
+    log("%-13s %4d³ cells %5.2f  tau_first %5.2f  thick %.2f  S_ms share %.3f  ratio %.3f  rel_l2 %.3f  "
+        "march E+S_1 / MC's %.3f  solve %.1f s%s"
+        % (name, res, tau_max, tau_first, share, row["ms_share"], row["ratio"], row["rel_l2"], row["march_first"], row["solve_s"],
            "  [warned]" if row["warnings"] else ""))
     return row
 

@@ -439,10 +439,22 @@ class Marcher:
         return (dr.detach(T), dr.detach(c), dr.detach(tau1), dr.detach(g1), dL)
 
 
+TAU_STEP = 0.1     # default_step: the most optical depth a default step through a homogeneous medium spans
+
+
 def default_step(scene, medium):
-    """Half the smallest voxel; for homogeneous media 1/64 of the smallest bbox edge."""
+    """Half the smallest voxel; for homogeneous media 1/64 of the smallest bbox edge, and no more than
+    TAU_STEP optical depths of its largest extinction. The step's source is read at its midpoint, so
+    S_1's light transmittance, which falls by e^-tau across a step, is what a long step gets wrong
+    (measured, ``dvr_single_scatter`` E + S_1 against ``dvr_multiple_mc`` max_depth 2 on the
+    isotropic cube of ``benchmarks.grid_solvers``: 0.974 / 0.998 of Monte Carlo's at tau·h 0.25 / 0.1 with
+    sigma_t 8, 0.249 at tau·h 2 with sigma_t 64, where 1/64 of the edge alone gave those steps)."""
     vs = _media.voxel_size(scene, medium)
     if vs is not None:
         return 0.5 * vs
-    ext = _media.medium_bbox(scene, medium).extents()
-    return float(min(ext)) / 64.0
+    bbox = _media.medium_bbox(scene, medium)
+    with dr.suspend_grad():
+        sigma_t = _media.optical_properties(medium, mi.Point3f(bbox.center()))[0]
+        sigma_max = float(dr.max(dr.detach(sigma_t), axis=None)[0]) if dr.width(sigma_t) else 0.0
+    h = float(min(bbox.extents())) / 64.0
+    return min(h, TAU_STEP / sigma_max) if sigma_max > 0 else h
