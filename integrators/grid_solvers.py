@@ -211,7 +211,7 @@ class GridSolverIntegrator(SingleScatter):
         if share > THICK_SHARE:
             warnings.warn("integrator %s: %.0f%% of the first scattering falls in cells of optical depth > %g "
                           "(up to %.3g): the cells' mean radiance misstates S_ms there (S8 on a homogeneous cube, "
-                          "cells of depth 2 / 4: x0.69 / x0.31 of Monte Carlo's, benchmarks/grid_thick_cells.py); "
+                          "cells of depth 2 / 4: x0.84 / x0.45 of Monte Carlo's, benchmarks/grid_thick_cells.py); "
                           "a finer resolution lowers it" % (self.name, 100 * share, grid.THICK_CELL, tau_max))
 
     def _solved(self, scene):
@@ -437,10 +437,10 @@ slant optical depth (DISORT 1 thick, mu0 = 0.1, nz 64, S8: R(mu = 0.1) -43%, R(m
 -4.0% and -2.6%: the lit layer's fluence falls e^-5 across a cell; use ``exact`` there). Multiple scattering between surfaces and the medium is absent. Optically thick cells: S_ms is
 read from the cells' mean radiance, which in a cell of optical depth > 1 is not what lies near its
 lit faces, where the camera looks (``python -m benchmarks.grid_thick_cells``, S8 at 32³ on a
-homogeneous isotropic cube, albedo 0.9: S_ms x0.99 / x0.93 / x0.69 / x0.31 / x0.04 of
-dvr_multiple_mc's at cell depth 0.5 / 1 / 2 / 4 / 12; a finer grid helps slowly: sigma_t 64 at 16³ /
-32³ / 64³ x0.13 / x0.31 / x0.57); a one-line warning names the share of the first scattering in cells
-deeper than 1 when it exceeds 25%. The grid's error (resolution, angular order) is in the module
+homogeneous isotropic cube, albedo 0.9, against dvr_multiple_mc's S_ms: x1.01 / x0.99 / x0.84 / x0.45 /
+x0.06 at cell depth 0.5 / 1 / 2 / 4 / 12; sigma_t 64 at 16³ / 32³ / 64³, cells of depth 8 / 4 / 2:
+x0.19 / x0.45 / x0.82); a one-line warning names the share of the first scattering in cells deeper
+than 1 when it exceeds 25%. The grid's error (resolution, angular order) is in the module
 docstring and the README.
 """
 

@@ -293,7 +293,7 @@ def test_first_scattering_from_the_grid_warns_for_sampled_local_emitters():
 def test_thick_cells_warn_in_one_line():
     """A cube of cells of optical depth 2 (sigma_t 8 at 8³ over [-1, 1]^3: all of its first scattering in
     thick cells) warns in one line that names the share and the deepest cell; cells of depth 0.5 do not
-    (benchmarks/grid_thick_cells.py: S8 S_ms x0.69 of Monte Carlo's at cell depth 2)."""
+    (benchmarks/grid_thick_cells.py: S8 S_ms x0.84 of Monte Carlo's at cell depth 2)."""
     import warnings
     for sigma_t, expect in ((8.0, "100% of the first scattering falls in cells of optical depth > 1 (up to 2)"),
                             (2.0, None)):
