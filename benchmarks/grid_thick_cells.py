@@ -80,7 +80,8 @@ def run_case(name, size, spp_ref, spp_single, spp_grid, log):
     noise = ((n_ref * np.linalg.norm(ref)) ** 2 + (n_first * np.linalg.norm(first)) ** 2
              + (n_grid * np.linalg.norm(grid)) ** 2) / scale ** 2
     err = np.linalg.norm(ms_grid - ms_ref) / scale
-    tau_first, share, tau_max = first_scattering_depth(integ.solution)
+    sol = integ.solution
+    tau_first, share, tau_max = first_scattering_depth(sol.medium, sol.direct + sol.sky)
     row = {"resolution": res, "cell_depth": tau_max, "tau_first": tau_first, "thick_share": share,
            "ratio": float(ms_grid.sum() / ms_ref.sum()), "rel_l2": float(np.sqrt(max(err * err - noise, 0.0))),
            "raw_rel_l2": float(err), "ms_share": float(ms_ref.sum() / ref.sum()), "spp_ref": spp_ref,

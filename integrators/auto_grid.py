@@ -4,12 +4,19 @@ A grid solver renders E + S_1 exactly and takes the multiply scattered share fro
 its error is a fraction r of that share, whose size the probe already measures (it is the
 predicted error of ``dvr_single_scatter``, e_ss):
 
-    e_grid = e_ss · r,   r = R0 + R1·min(tau_cell, 1) + K·s + A·g^(N+2)
+    e_grid = e_ss · r,   r = R0 + R1·min(tau_cell, 1) + (1 - e^-T·max(tau_first - 1, 0)) + K·s + A·g^(N+2)
 
 * tau_cell: the optical depth across one solver cell (the cells' mean extinction times their
   longest side, weighted by itself). R0, R1 from S4 on the isotropic homogeneous cube
   (grid_solvers.json, 359cc98, r = e / e_ss with e_ss = 0.568): r = 0.0498 at tau_cell 0.5 (8³),
   0.0345 at 0.33 (12³), 0.0225 at 0.125 (32³), a line through the first and last.
+* tau_first: the cells' optical depth weighted by the first scattering they hold (the lights'
+  uncollided fluence on the cells' means, ``first_scattering_depth``): above one optical depth per
+  cell the cells' mean radiance misstates S_ms where the camera looks (the grid solvers warn). T by
+  least squares over S8 on the isotropic homogeneous cube (``benchmarks/grid_thick_cells.py`` at
+  229cc95, r = the relative L2 error of S_ms against Monte Carlo's): r = 0.19 / 0.58 / 0.96 at cells of
+  depth 2 / 4 / 12 (32³), 0.87 at 8 (16³), 0.20 at 2 (64³); T = 0.198 predicts 0.27 / 0.53 / 0.97, 0.84,
+  0.27. The smoke's tau_first is 0.38-0.60 at 16-32 voxels: no term.
 * s: the structure the grid cannot hold, ||sigma_t - its cell means|| / ||sigma_t|| over
   4 x 4 x 4 samples per cell. K by least squares over the smoke (same file, e_ss = 0.504; S4
   r = 0.32 at 8, 0.27 at 12, 0.11 at 32³ voxels, where s = 0.80, 0.68, 0.33 and tau_cell 3-5,
@@ -60,6 +67,8 @@ import drjit as dr
 import numpy as np
 
 R0, R1 = 0.0134, 0.0728
+T_THICK = 0.198
+SKY_DIRECTIONS = 8       # first_scattering_depth: the sky's escape walks (a sky alone, a cell deeper than 1)
 K_STRUCTURE = 0.264
 A_ANISO = 0.53
 C_SWEEP = 6.5e-8
@@ -71,13 +80,38 @@ RESOLUTIONS = (16, 32)
 CANDIDATES = tuple(("dvr_discrete_ordinates", {"order": n, "resolution": r}) for n in (4, 8) for r in RESOLUTIONS)
 
 
+def first_scattering_depth(scene, sigma, albedo, spacing, origin):
+    """``grid.first_scattering_depth``'s tau_first of the cells' mean extinction and albedo ([z, y, x])
+    under the scene's point and directional lights (the solver's, ``grid_scene.scene_lights``), or its
+    sky where it has no other (its escape walks, SKY_DIRECTIONS of them, cost seconds at 32³: with a
+    sun the sun's walk alone weights the cells); 0 where no cell is deeper than ``grid.THICK_CELL``
+    (the term it feeds is then 0: no walk)."""
+    import jax.numpy as jnp
+    from optical_models.solvers import grid
+    from .grid_scene import scene_lights
+    if float(sigma.max()) * max(spacing) <= grid.THICK_CELL:
+        return 0.0
+    center = np.asarray(origin) + 0.5 * np.asarray(sigma.shape[::-1]) * np.asarray(spacing)
+    lights = scene_lights(scene, "dvr_auto", center)
+    local, sky = grid.split_lights(lights)
+    nc = max((np.size(getattr(l, f)) for l in lights for f in ("irradiance", "intensity", "radiance")
+              if hasattr(l, f)), default=1)
+    channels = lambda v: jnp.asarray(np.repeat(v[..., None], nc, -1), jnp.float32)
+    gm = grid.GridMedium(channels(sigma), channels(albedo), channels(0 * sigma), spacing, origin)
+    if local:
+        phi = np.asarray(grid.direct_fluence(gm, local).fluence, np.float64)
+    else:
+        phi = np.asarray(grid.sky_fluence(gm, sky, SKY_DIRECTIONS), np.float64)
+    return grid.first_scattering_depth(gm, np.asarray(gm.albedo) * np.asarray(gm.sigma_t) * phi)[0]
+
+
 def medium_structure(scene, medium, resolution):
-    """(tau_cell, s, cells, grey, a_max, tau_chord) of the medium on ``resolution`` voxels along its
-    longest axis (or an (nx, ny, nz) tuple)."""
+    """(tau_cell, s, cells, grey, a_max, tau_chord, tau_first) of the medium on ``resolution`` voxels along
+    its longest axis (or an (nx, ny, nz) tuple)."""
     from .grid_scene import fine_samples
     fine = tuple(2 * int(n) for n in resolution) if isinstance(resolution, tuple) else 2 * resolution
     with dr.suspend_grad():
-        samples, (spacing, _, _) = fine_samples(scene, medium, fine)     # 4 samples per cell axis
+        samples, (spacing, origin, _) = fine_samples(scene, medium, fine)     # 4 samples per cell axis
     sigma_t, albedo = (np.array(v, np.float32) for v in samples[:2])
     grey = bool(np.all(sigma_t[..., 1:] == sigma_t[..., :1]) and np.all(albedo[..., 1:] == albedo[..., :1]))
     sigma = sigma_t.mean(-1, dtype=np.float64)
@@ -91,7 +125,9 @@ def medium_structure(scene, medium, resolution):
     sides = np.array(sigma.shape[::-1], np.float64) * np.asarray(spacing, np.float64)
     chord = 4 * np.prod(sides) / (2 * (sides[0] * sides[1] + sides[1] * sides[2] + sides[0] * sides[2]))
     tau_chord = float(np.sum(means ** 2) / max(np.sum(means), 1e-30) * chord)
-    return tau_cell, s, nx * ny * nz, grey, float(albedo.max()), tau_chord
+    a_cell = albedo.mean(-1, dtype=np.float64).reshape(nz, 4, ny, 4, nx, 4).mean(axis=(1, 3, 5))
+    tau_first = first_scattering_depth(scene, means, a_cell, tuple(4 * float(v) for v in spacing), origin)
+    return tau_cell, s, nx * ny * nz, grey, float(albedo.max()), tau_chord, tau_first
 
 
 def phase_g(medium):
@@ -106,8 +142,9 @@ def phase_g(medium):
 
 def predict(e_ss, structure, g, order):
     """Predicted relative L2 error of S_``order`` on a medium of ``structure`` (medium_structure)."""
-    tau_cell, s = structure[:2]
-    return e_ss * (R0 + R1 * min(tau_cell, 1.0) + K_STRUCTURE * s + A_ANISO * g ** (order + 2))
+    tau_cell, s, tau_first = structure[0], structure[1], structure[6]
+    thick = 1.0 - math.exp(-T_THICK * max(tau_first - 1.0, 0.0))
+    return e_ss * (R0 + R1 * min(tau_cell, 1.0) + thick + K_STRUCTURE * s + A_ANISO * g ** (order + 2))
 
 
 def iterations(structure):

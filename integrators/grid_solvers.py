@@ -207,7 +207,7 @@ class GridSolverIntegrator(SingleScatter):
         """One line when more than THICK_SHARE of the first scattering falls in cells of optical depth
         > grid.THICK_CELL (``grid.first_scattering_depth``): their mean radiance misstates S_ms."""
         from optical_models.solvers import grid
-        tau_first, share, tau_max = grid.first_scattering_depth(solution)
+        _, share, tau_max = grid.first_scattering_depth(solution.medium, solution.direct + solution.sky)
         if share > THICK_SHARE:
             warnings.warn("integrator %s: %.0f%% of the first scattering falls in cells of optical depth > %g "
                           "(up to %.3g): the cells' mean radiance misstates S_ms there (S8 on a homogeneous cube, "

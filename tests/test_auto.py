@@ -71,6 +71,16 @@ def test_large_film_picks_a_grid_solver():
     assert c.costs[min(c.costs, key=c.costs.get)] < c.costs["dvr_multiple_mc"] and "predicted cost" in str(c), c
 
 
+def test_thick_cells_keep_the_grid_solvers_out():
+    """A cube of sigma_t 32 (cells of optical depth 4 at 16³, 2 at 32³) on the 2048² film at tolerance 0.1:
+    S8's S_ms there is off by 0.19-0.58 of itself (benchmarks/grid_thick_cells.py), so the grid's
+    predicted error (the thick-cell term of auto_grid: r 0.27-0.53) is above the tolerance and Monte Carlo
+    is kept (S8 and S4 0.17 at 32³, 0.34 at 16³). Without that term S4 at 16³ is chosen, predicted 0.055."""
+    c = choose(cube_scene(32.0, 0.9, size=2048, sky=0, emission=0), tolerance=0.1, **PROBE)
+    grid = [k for k in c.estimates if "ordinates" in k]
+    assert c.model == "dvr_multiple_mc" and grid and all(c.estimates[k] > 0.1 for k in grid), c
+
+
 def test_small_film_keeps_monte_carlo():
     """The same cube on 16² at tolerance 0.1: the grid solvers are within it (0.018) but a solve
     (>= 3.1 s predicted) costs far more than Monte Carlo's 0.06-0.1 s (probe seeds 0 and 5)."""

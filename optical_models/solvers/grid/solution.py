@@ -108,15 +108,15 @@ class Solution:
 THICK_CELL = 1.0
 
 
-def first_scattering_depth(sol, thick=THICK_CELL):
-    """(tau_first, thick_share, tau_max) of a concrete solve: the optical depth of its cells (extinction
-    times the longest side) averaged with the weight of the first scattering each holds (``direct`` +
-    ``sky``, all channels), the share of that first scattering in cells deeper than ``thick``, and the
-    deepest cell. Cell-averaged moments misstate S_ms where the share is large (the collided radiance
-    falls steeply inside such cells; ``benchmarks/grid_thick_cells.py``). (0, 0, tau_max) with no light."""
-    m = sol.medium
-    tau = np.asarray(m.sigma_t, np.float64) * max(m.spacing)
-    first = np.broadcast_to(np.asarray(sol.direct, np.float64) + np.asarray(sol.sky, np.float64), tau.shape)
+def first_scattering_depth(medium, first, thick=THICK_CELL):
+    """(tau_first, thick_share, tau_max) of a GridMedium and its first-scattering source ``first``
+    [z, y, x, C] (a Solution's ``direct + sky``): the optical depth of its cells (extinction times the
+    longest side) averaged with the weight of the first scattering each holds (all channels), the
+    share of that first scattering in cells deeper than ``thick``, and the deepest cell. Cell-averaged
+    moments misstate S_ms where the share is large (the collided radiance falls steeply inside such
+    cells; ``benchmarks/grid_thick_cells.py``). (0, 0, tau_max) with no light."""
+    tau = np.asarray(medium.sigma_t, np.float64) * max(medium.spacing)
+    first = np.broadcast_to(np.asarray(first, np.float64), tau.shape)
     total = float(first.sum())
     if not total > 0:
         return 0.0, 0.0, float(tau.max())
