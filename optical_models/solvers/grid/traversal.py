@@ -128,6 +128,15 @@ def transmittance_from(medium, d, tmax=None, points=None):
     exp(-optical depth from the voxel back along -d to the boundary, or tmax) times the in-voxel
     average (1 - e^-x)/x with x = tau·mean chord.  Returns [R, C].  (One program: eagerly its ~25
     small operations cost a solve's first call 1.2 s of lowering and cache look-ups at 32³.)
+
+    Known error: the one line gives every face the shadow of the face it leaves by, so a voxel whose side
+    faces lie in a neighbour's shadow takes too much light: on a homogeneous 64³ grid of cells of optical
+    depth 0.25 (the 2x grid of benchmarks.grid_solvers' cube at sigma_t 8, 32³) the absorbed power is 4.7%
+    above the exact per-voxel average of e^-tau (5.760 per unit irradiance, from 64 points per voxel); on the
+    smoke's 2x grid 7.4% above a form with one line per lit face (3260 against 3035). That face form (scratch,
+    within 0.4% of the exact average) is not used: with it S8's S_ms reads 0.964 / 0.975 of Monte Carlo's at
+    32³ / 64³ on that cube (0.953 on the smoke) against 1.010 / 1.000 (1.045) with this one, so the solve's
+    own shortfall of ~2-3% near lit faces, which this excess offsets, has to be found first (session 16).
     """
     p = grid_points(medium) if points is None else points
     back = -d
