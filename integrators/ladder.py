@@ -39,8 +39,8 @@ def _grad_enabled(params):
 COMMON_ROWS = """\
      * - step_size
        - |float|
-       - March step in scene units, > 0 (Default: half the smallest voxel, 1/64 of the smallest bbox edge of
-         a homogeneous medium, each step held to 0.1 optical depths of the extinction last read)
+       - March step in scene units, > 0 (Default: half the smallest voxel; for a homogeneous medium 1/64
+         of the smallest bbox edge, at most 0.1 optical depths)
      * - quadrature
        - |string|
        - Step rule: ``riemann``, ``exact`` or ``linear`` (Default: ``exact``)

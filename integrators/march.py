@@ -18,14 +18,7 @@ Shadow feelers use the same core with g = 0 and I0 = 1 (0 at an opaque hit,
 ``eval_null_transmission`` at a null-flagged one).
 
 Each segment is cut into steps [a, b] of length h = ``step_size`` (the first
-one is u·h with u in (0, 1], random when ``jitter``). Without a ``step_size`` h is
-``default_step`` held to TAU_STEP optical depths of the extinction last read (the first
-step: at the segment's start; ``Marcher.adapt``): a step reads its source at one point, so
-S_1's light transmittance, which falls by e^-tau across the step, is what a long step gets
-wrong (``dvr_single_scatter`` E + S_1 against ``dvr_multiple_mc`` max_depth 2, the
-isotropic cube of ``benchmarks.grid_solvers`` under its sun: sigma_t 8 homogeneous 0.974 at
-tau·h 0.25 -> 0.998; sigma_t 64 0.249 at tau·h 2 -> 1.023; on 8³ voxels, sigma_t 16,
-0.31 at half a voxel -> 1.001). With tau0, g0 at a and
+one is u·h with u in (0, 1], random when ``jitter``). With tau0, g0 at a and
 tau1, g1 at b, a step has transmittance T and adds h·(A·g0 + B·g1)·Tr to I,
 where Tr is the transmittance from the eye to a:
 
@@ -184,7 +177,6 @@ class Marcher:
         self.media = _media.scene_media(scene)
         self.lanes = _media.MediumLanes(self.media)
         self.steps = [step_size or default_step(scene, m) for m in self.media]
-        self.adaptive = step_size is None and attenuate      # default steps follow TAU_STEP (``adapt``)
         sensor_medium = scene.sensors()[0].get_medium() if scene.sensors() else None
         self.sensor_index = self.index_of(sensor_medium)
         bb = scene.bbox()
@@ -359,11 +351,7 @@ class Marcher:
             if probe is not None:
                 acc = probe.start(acc, sample, active)
         t = mi.Float(t0)
-        if self.adaptive:      # the first step follows the extinction at the segment's start too
-            h_first = self.adapt(h, tau0 if linear else self.properties(idx, p0, active)[0])
-        else:
-            h_first = h
-        hcur = dr.opaque(mi.Float, 0, dr.width(o)) + u * h_first   # not a literal: the body changes it
+        hcur = dr.opaque(mi.Float, 0, dr.width(o)) + u * h   # not a literal: the body changes it
 
         def body(t, hcur, Tr, L, dL, tau0, g0, acc, active, sampler):
             b = dr.minimum(t + hcur, t1)
@@ -390,7 +378,7 @@ class Marcher:
                 q = m / self.rr_threshold
                 survive = sampler.next_1d(active) < q
                 Tr = dr.select(roulette, dr.select(survive, Tr / dr.maximum(q, 1e-30), 0), Tr)
-            t, hcur = b, self.adapt(h, tau1) if self.adaptive else mi.Float(h)
+            t, hcur = b, mi.Float(h)
             active = active & (t < t1) & dr.any(Tr > 0)
             return t, hcur, Tr, L, dL, tau1, g1, acc, active, sampler
 
@@ -405,14 +393,6 @@ class Marcher:
         state = dr.while_loop(state, lambda *s: s[-2], loop_body, label="dvr step (%s)" % mode.name)
         Tr, L, dL, acc, sampler = state[2], state[3], state[4], state[-3], state[-1]
         return Tr, L, dL, acc, sampler
-
-    @staticmethod
-    def adapt(h, sigma_t):
-        """The default step h held to TAU_STEP optical depths of the extinction just read (detached, its
-        largest channel): the next step's length. The replay reads the same values, so it takes the same
-        steps; the derivative does not follow the steps' placement (as it does not follow the jitter's)."""
-        m = dr.max(dr.detach(sigma_t))
-        return dr.select(m * h > TAU_STEP, TAU_STEP / dr.maximum(m, 1e-30), mi.Float(h))
 
     def sample_t(self, a, b):
         """Where a step [a, b] reads the medium: the midpoint for ``exact``, else the end."""
@@ -459,13 +439,22 @@ class Marcher:
         return (dr.detach(T), dr.detach(c), dr.detach(tau1), dr.detach(g1), dL)
 
 
-TAU_STEP = 0.1     # the most optical depth a default step spans (``Marcher.adapt``)
+TAU_STEP = 0.1     # default_step: the most optical depth a default step through a homogeneous medium spans
 
 
 def default_step(scene, medium):
-    """Half the smallest voxel; for homogeneous media 1/64 of the smallest bbox edge. Along a ray the
-    march holds it to TAU_STEP optical depths of the extinction it last read (``Marcher.adapt``)."""
+    """Half the smallest voxel; for homogeneous media 1/64 of the smallest bbox edge, and no more than
+    TAU_STEP optical depths of its largest extinction. The step's source is read at its midpoint, so
+    S_1's light transmittance, which falls by e^-tau across a step, is what a long step gets wrong
+    (measured, ``dvr_single_scatter`` E + S_1 against ``dvr_multiple_mc`` max_depth 2 on the
+    isotropic cube of ``benchmarks.grid_solvers``: 0.974 / 0.998 of Monte Carlo's at tau·h 0.25 / 0.1 with
+    sigma_t 8, 0.249 at tau·h 2 with sigma_t 64, where 1/64 of the edge alone gave those steps)."""
     vs = _media.voxel_size(scene, medium)
     if vs is not None:
         return 0.5 * vs
-    return float(min(_media.medium_bbox(scene, medium).extents())) / 64.0
+    bbox = _media.medium_bbox(scene, medium)
+    with dr.suspend_grad():
+        sigma_t = _media.optical_properties(medium, mi.Point3f(bbox.center()))[0]
+        sigma_max = float(dr.max(dr.detach(sigma_t), axis=None)[0]) if dr.width(sigma_t) else 0.0
+    h = float(min(bbox.extents())) / 64.0
+    return min(h, TAU_STEP / sigma_max) if sigma_max > 0 else h

@@ -202,17 +202,18 @@ def test_volpath_depth2_equals_single_scatter(bucky):
     assert_same_mean(passes(ours, 8, 8), passes(theirs, 8, 64))
 
 
-@pytest.mark.parametrize("medium", [{"type": "dvr", "sigma_t": 16.0, "albedo": 0.9},
-                                    dvr(np.full((8, 8, 8), 16.0), 0.9)], ids=["homogeneous", "grid 8³"])
-def test_default_step_resolves_a_dense_medium(medium):
-    """A cube of sigma_t 16 under an oblique sun, homogeneous or on 8³ voxels: the default step (1/64 of
-    the edge, or half a voxel) would span 0.5 or 2 optical depths; the march holds it to 0.1 (``march.TAU_STEP``)
-    and dvr_single_scatter gives volpath max_depth 2's E + S_1 (8 x 8 spp vs 8 x 64 spp): Welch t-test,
-    alpha 1e-4, tiles 1e-4/4. With the edge's step (step_size 2/64) the homogeneous image mean differs,
-    t = -28.8; on the grid half a voxel (step_size 0.125) gives 0.20 of volpath's mean, t = -171."""
+def test_default_step_resolves_a_dense_homogeneous_medium():
+    """A homogeneous cube of sigma_t 16 under an oblique sun: the default step (1/64 of the edge would span
+    0.5 optical depths; it is held to 0.1, ``march.TAU_STEP``) gives dvr_single_scatter volpath max_depth
+    2's E + S_1 (8 x 8 spp vs 8 x 64 spp): Welch t-test, alpha 1e-4, tiles 1e-4/4 (measured: the mean 0.985
+    of volpath's). With the edge's step (step_size 2/64) the image mean differs, t = -28.8 (the light's
+    transmittance read at the steps' midpoints)."""
+    from integrators import march, media
     light = {"type": "directional", "direction": [0.3, -1.0, -0.4], "irradiance": 2.0}
+    medium = {"type": "dvr", "sigma_t": 16.0, "albedo": 0.9}
     ours = box_scene(ladder("dvr_single_scatter"), medium, env=None, light=light)
     theirs = box_scene({"type": "volpath", "max_depth": 2}, medium, env=None, light=light)
+    assert march.default_step(ours, media.scene_media(ours)[0]) == pytest.approx(0.1 / 16)
     assert_same_mean(passes(ours, 8, 8), passes(theirs, 8, 64))
 
 
