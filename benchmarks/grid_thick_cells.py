@@ -28,13 +28,12 @@ Writes benchmarks/results/grid_thick_cells.json and benchmarks/charts/grid_thick
 """
 import argparse
 import os
-import time
 import warnings
 
 import numpy as np
 
 from benchmarks.common import subplots, save_chart, write_results
-from benchmarks.grid_solvers import cube_scene, smoke_scene
+from benchmarks.grid_solvers import cube_scene, smoke_scene, timed_render
 from optical_models.app import bench
 
 DEPTHS = (0.1, 0.5, 1, 2, 4, 12)
@@ -52,16 +51,9 @@ def case(name, size):
 
 
 def halves(scene, integrator, spp, seeds):
-    """Mean of two renders of spp/2 (float64), its noise ||a - b||/2, wall seconds."""
-    import drjit as dr
-    import mitsuba as mi
-    t0, out = time.perf_counter(), []
-    for seed in seeds:
-        img = mi.render(scene, integrator=integrator, spp=spp // 2, seed=seed)
-        dr.eval(img)
-        dr.sync_thread()
-        out.append(np.array(img, np.float64))
-    return (out[0] + out[1]) / 2, bench.rel_l2(out[0], out[1]) / 2, time.perf_counter() - t0
+    """Mean of two renders of spp/2 (``grid_solvers.timed_render``), its noise ||a - b||/2, wall seconds."""
+    (a, ta), (b, tb) = (timed_render(scene, integrator, spp // 2, seed) for seed in seeds)
+    return (a + b) / 2, bench.rel_l2(a, b) / 2, ta + tb
 
 
 def run_case(name, size, spp_ref, spp_single, spp_grid, log):

@@ -84,13 +84,10 @@ def first_scattering_depth(scene, sigma, albedo, spacing, origin):
     """``grid.first_scattering_depth``'s tau_first of the cells' mean extinction and albedo ([z, y, x])
     under the scene's point and directional lights (the solver's, ``grid_scene.scene_lights``), or its
     sky where it has no other (its escape walks, SKY_DIRECTIONS of them, cost seconds at 32³: with a
-    sun the sun's walk alone weights the cells); 0 where no cell is deeper than ``grid.THICK_CELL``
-    (the term it feeds is then 0: no walk)."""
+    sun the sun's walk alone weights the cells)."""
     import jax.numpy as jnp
     from optical_models.solvers import grid
     from .grid_scene import scene_lights
-    if float(sigma.max()) * max(spacing) <= grid.THICK_CELL:
-        return 0.0
     center = np.asarray(origin) + 0.5 * np.asarray(sigma.shape[::-1]) * np.asarray(spacing)
     lights = scene_lights(scene, "dvr_auto", center)
     local, sky = grid.split_lights(lights)
@@ -126,7 +123,10 @@ def medium_structure(scene, medium, resolution):
     chord = 4 * np.prod(sides) / (2 * (sides[0] * sides[1] + sides[1] * sides[2] + sides[0] * sides[2]))
     tau_chord = float(np.sum(means ** 2) / max(np.sum(means), 1e-30) * chord)
     a_cell = albedo.mean(-1, dtype=np.float64).reshape(nz, 4, ny, 4, nx, 4).mean(axis=(1, 3, 5))
-    tau_first = first_scattering_depth(scene, means, a_cell, tuple(4 * float(v) for v in spacing), origin)
+    from optical_models.solvers.grid import THICK_CELL       # (JAX, imported only once a medium is probed)
+    # no cell deeper than THICK_CELL: the thick-cell term is 0 whatever the weights (no walk)
+    tau_first = 0.0 if tau.max() <= THICK_CELL else first_scattering_depth(
+        scene, means, a_cell, tuple(4 * float(v) for v in spacing), origin)
     return tau_cell, s, nx * ny * nz, grey, float(albedo.max()), tau_chord, tau_first
 
 
